@@ -1,0 +1,312 @@
+"""Per-tick cost of :meth:`daq.pipeline.Pipeline.process` and of encoding its records.
+
+``python -m bench.pipeline_cost --json PATH [--seconds 60] [--repeats 3]``
+
+Input: ``--seconds`` of the virtual robot on the paper's first scenario (the daemon's
+default config), read from the backend once before timing (so the simulator is not
+timed). Then, ``--repeats`` times, interleaved so that machine load hits every figure
+alike:
+
+- ``process``: ``Pipeline.process(tick, snapshot)`` per tick, everything included (the
+  daemon's sampling-path cost, without the HAL read);
+- ``process_no_estimators``: the same on a fresh pipeline whose ``estimators.step``
+  returns the results recorded in the first pass (same outputs, no filter or baseline
+  work): the pipeline's own cost (prefilters, the SensorFrame, record building);
+- ``process_replay``: as ``process_no_estimators`` with the pipeline built the way
+  ``posd replay`` builds it when it writes no file (``records="replay"``: only
+  ``/estimate/state`` and ``/diagnostics``), when the pipeline has that option;
+- ``encode``: every record of a tick encoded by its topic's encoder (what the MCAP
+  writer thread does before the mcap record), and beside it the generic compact-JSON
+  encoder on the same messages (the encoder before the per-schema ones), per message
+  schema too;
+- ``write``: :meth:`daq.mcap_writer.McapLogWriter.write_many` of each tick's records
+  (encoding, mcap records, zstd chunks, the flush every 0.5 s) into a temporary
+  directory: the writer thread's CPU per tick.
+
+It prints the median and mean microseconds per tick of each, the ratios, and the target
+for the pipeline's own cost (<= 20 us median per tick); the load average is recorded at
+start and end (the machine is shared).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import sys
+import tempfile
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+TARGET_OWN_US = 20.0
+PERIOD_NS = 10_000_000
+
+
+def _inputs(seconds: float) -> tuple[Any, Any, list[tuple[Any, Any]]]:
+    """(config, backend params, [(tick, snapshot)]) of the virtual robot."""
+    from daq.pipeline import backend_ticks
+    from daq.sampler import uniform_times
+    from hal.registry import create_backend
+    from services.config import load_config
+
+    cfg = load_config(None, environ={})
+    backend = create_backend(cfg.hal)
+    backend.open()
+    try:
+        n = round(seconds * 1e9 / PERIOD_NS)
+        ticks = list(backend_ticks(backend, uniform_times(PERIOD_NS, PERIOD_NS, n), PERIOD_NS))
+    finally:
+        backend.close()
+    return cfg, backend.params, ticks
+
+
+def _pipeline(cfg: Any, params: Any, first: Any, **options: Any) -> Any:
+    from daq.pipeline import ChannelInfo, Pipeline
+    from fusion.types import Pose2D
+    from hal.clock import WallClock
+    from hal.types import ChannelKind
+
+    truth = first.truth
+    return Pipeline(
+        channels=[ChannelInfo(c.name, c.role, ChannelKind(c.kind)) for c in cfg.hal.channels],
+        code_label="adc",
+        geometry=params.nominal_geometry(),
+        start=Pose2D(first.t_ns, truth.x_m, truth.y_m, truth.theta_rad),
+        fusion_doc=cfg.fusion,
+        prefilter=cfg.prefilter.settings(),
+        wall=WallClock(0, 1_700_000_000_000_000_000),
+        period_ns=PERIOD_NS,
+        stale_after_ns=cfg.daq.stale_after_ns,
+        has_truth=True,
+        baselines=cfg.daq.baselines,
+        **options,
+    )
+
+
+def _time_process(
+    pipeline: Any, ticks: list[tuple[Any, Any]], keep: list[Any] | None = None
+) -> list[int]:
+    clock = time.perf_counter_ns
+    process = pipeline.process
+    out = []
+    for tick, snapshot in ticks:
+        t0 = clock()
+        records = process(tick, snapshot)
+        out.append(clock() - t0)
+        if keep is not None:
+            keep.append(records)
+    return out
+
+
+def _canned(results: list[Any]) -> Callable[[Any], Any]:
+    it = iter(results)
+
+    def step(_frame: Any) -> Any:
+        return next(it)
+
+    return step
+
+
+def _recording(step: Callable[[Any], Any], into: list[Any]) -> Callable[[Any], Any]:
+    def wrapped(frame: Any) -> Any:
+        result = step(frame)
+        into.append(result)
+        return result
+
+    return wrapped
+
+
+def _time_encode(
+    batches: list[list[Any]], encoders: dict[str, Any], per_schema: dict[str, list[int]]
+) -> list[int]:
+    clock = time.perf_counter_ns
+    out = []
+    for batch in batches:
+        t0 = clock()
+        for topic, _t, msg in batch:
+            encoders[topic](msg)
+        out.append(clock() - t0)
+    # per message, by schema (a second pass, so the per-tick figure has no extra clocks)
+    for batch in batches[:: max(1, len(batches) // 2000)]:
+        for topic, _t, msg in batch:
+            enc = encoders[topic]
+            t0 = clock()
+            enc(msg)
+            per_schema.setdefault(topic, []).append(clock() - t0)
+    return out
+
+
+def _time_write(batches: list[list[Any]], out_dir: Path) -> tuple[list[int], int]:
+    from daq.mcap_writer import McapLogWriter
+    from daq.pipeline import encoder_for_topic
+
+    writer = McapLogWriter(out_dir, encoder_for_topic=encoder_for_topic)
+    clock = time.thread_time_ns
+    out = []
+    for batch in batches:
+        t0 = clock()
+        writer.write_many(batch)
+        writer.maybe_flush()
+        out.append(clock() - t0)
+    writer.close()
+    size = sum(p.stat().st_size for p in writer.files)
+    for p in writer.files:
+        p.unlink()
+    return out, size
+
+
+def _stats(ns: list[int]) -> dict[str, float]:
+    return {
+        "median_us": statistics.median(ns) / 1e3,
+        "mean_us": statistics.fmean(ns) / 1e3,
+        "p99_us": sorted(ns)[max(0, int(0.99 * len(ns)) - 1)] / 1e3,
+    }
+
+
+def _schema_topic(topic: str) -> str:
+    for prefix in ("/raw/counter/", "/raw/adc/", "/sensor/", "/baseline/", "/fusion/status/"):
+        if topic.startswith(prefix):
+            return prefix + "*"
+    return topic
+
+
+def measure(seconds: float, repeats: int) -> dict[str, Any]:
+    import inspect
+
+    from daq import messages as m
+    from daq.pipeline import Pipeline, encoder_for_topic
+
+    load_start = os.getloadavg()
+    cfg, params, ticks = _inputs(seconds)
+    first = ticks[0][1]
+    has_replay_option = "records" in inspect.signature(Pipeline).parameters
+    full: list[int] = []
+    own: list[int] = []
+    replay: list[int] = []
+    enc_ns: list[int] = []
+    generic_ns: list[int] = []
+    write_ns: list[int] = []
+    per_schema: dict[str, list[int]] = {}
+    per_schema_generic: dict[str, list[int]] = {}
+    generic = m.JsonEncoder("generic", {})  # the compact-JSON encoder every schema had
+    generic_encode = getattr(m, "generic_encode", None) or generic.encode
+    mcap_bytes = 0
+    records_per_tick = 0.0
+    with tempfile.TemporaryDirectory(prefix="bench-pipeline-") as tmp:
+        for _ in range(repeats):
+            pipeline = _pipeline(cfg, params, first)
+            results: list[Any] = []
+            pipeline.estimators.step = _recording(pipeline.estimators.step, results)
+            batches: list[list[Any]] = []
+            full += _time_process(pipeline, ticks, batches)
+            canned = _pipeline(cfg, params, first)
+            canned.estimators.step = _canned(results)
+            own += _time_process(canned, ticks)
+            if has_replay_option:
+                lean = _pipeline(cfg, params, first, records="replay")
+                lean.estimators.step = _canned(results)
+                replay += _time_process(lean, ticks)
+            topics = {t for batch in batches for t, _l, _m in batch}
+            encoders = {}
+            for t in topics:
+                enc = encoder_for_topic(t)
+                assert enc is not None, t
+                encoders[t] = enc.encode
+            enc_ns += _time_encode(batches, encoders, per_schema)
+            generic_ns += _time_encode(
+                batches, {t: generic_encode for t in topics}, per_schema_generic
+            )
+            w, mcap_bytes = _time_write(batches, Path(tmp))
+            write_ns += w
+            records_per_tick = sum(len(b) for b in batches) / len(batches)
+    full_s, own_s, enc_s, gen_s = _stats(full), _stats(own), _stats(enc_ns), _stats(generic_ns)
+    schemas: dict[str, dict[str, float]] = {}
+    grouped: dict[str, tuple[list[int], list[int]]] = {}
+    for topic, ns in per_schema.items():
+        a, b = grouped.setdefault(_schema_topic(topic), ([], []))
+        a.extend(ns)
+        b.extend(per_schema_generic[topic])
+    for key, (a, b) in sorted(grouped.items()):
+        schemas[key] = {
+            "median_us": statistics.median(a) / 1e3,
+            "generic_median_us": statistics.median(b) / 1e3,
+            "ratio": statistics.median(b) / statistics.median(a),
+        }
+    result: dict[str, Any] = {
+        "seconds": seconds,
+        "ticks": len(ticks),
+        "repeats": repeats,
+        "records_per_tick": records_per_tick,
+        "process": full_s,
+        "process_no_estimators": own_s,
+        "process_replay": _stats(replay) if replay else None,
+        "estimators_share_median_us": full_s["median_us"] - own_s["median_us"],
+        "encode": enc_s,
+        "encode_generic": gen_s,
+        "encode_ratio_median": gen_s["median_us"] / enc_s["median_us"],
+        "encode_per_schema": schemas,
+        "write": _stats(write_ns),
+        "mcap_bytes_per_s": mcap_bytes / seconds,
+        "target_own_median_us": TARGET_OWN_US,
+        "meets_target": own_s["median_us"] <= TARGET_OWN_US,
+        "loadavg_start": load_start,
+        "loadavg_end": os.getloadavg(),
+        "cpu_count": os.cpu_count(),
+        "python": sys.version.split()[0],
+    }
+    return result
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m bench.pipeline_cost", description=__doc__)
+    parser.add_argument("--json", type=Path, help="write the figures as JSON here")
+    parser.add_argument("--seconds", type=float, default=60.0, help="virtual robot run, s")
+    parser.add_argument("--repeats", type=int, default=3)
+    args = parser.parse_args(argv)
+    r = measure(args.seconds, max(1, args.repeats))
+
+    def line(label: str, s: dict[str, float]) -> str:
+        return (
+            f"  {label:<26} median {s['median_us']:7.1f} us  mean {s['mean_us']:7.1f}  "
+            f"p99 {s['p99_us']:7.1f}"
+        )
+
+    own = r["process_no_estimators"]
+    lines = [
+        f"bench.pipeline_cost: {r['ticks']} ticks x {r['repeats']} (virtual robot, "
+        f"{r['records_per_tick']:.1f} records per tick), per tick:",
+        line("process (all)", r["process"]),
+        line("process w/o estimators", own),
+    ]
+    if r["process_replay"] is not None:
+        lines.append(line("  records='replay'", r["process_replay"]))
+    lines += [
+        line("encode (per-schema)", r["encode"]),
+        line("encode (generic JSON)", r["encode_generic"]),
+        f"  {'':<26} encode speed-up {r['encode_ratio_median']:.2f}x (generic / per-schema)",
+        line("write_many (thread CPU)", r["write"]),
+        "  per message (median us, per-schema vs generic):",
+    ]
+    for key, s in r["encode_per_schema"].items():
+        lines.append(
+            f"    {key:<28} {s['median_us']:6.2f} vs {s['generic_median_us']:6.2f} "
+            f"({s['ratio']:.2f}x)"
+        )
+    verdict = "PASS" if r["meets_target"] else "MISS"
+    lines.append(
+        f"  pipeline's own cost {own['median_us']:.1f} us median "
+        f"(target <= {r['target_own_median_us']:.0f} us): {verdict}; "
+        f"load {r['loadavg_start'][0]:.2f} -> {r['loadavg_end'][0]:.2f}"
+    )
+    print("\n".join(lines))
+    if args.json:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(r, indent=2) + "\n", encoding="utf-8")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
