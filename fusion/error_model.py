@@ -433,8 +433,6 @@ def quantisation_bias_sigma(resolution: float, noise_density: float, bandwidth_h
 
 
 _IDENTITY = np.eye(S.SIZE)
-_ZERO_ERROR = np.zeros(S.SIZE)  # the error state between updates (reset by feedback)
-_ZERO_ERROR.flags.writeable = False
 _CONSIDER_GYRO_SCALE = np.zeros(S.SIZE, dtype=bool)
 _CONSIDER_GYRO_SCALE[S.S_G] = True
 # Eq. 12 compares two positions that both move along the gyro's heading (the
@@ -455,6 +453,16 @@ _CONSIDER_IN_EQ12_HEADING = np.zeros(S.SIZE, dtype=bool)
 _CONSIDER_IN_EQ12_HEADING[[S.TH_E, S.TH_G, S.B_G, S.S_G]] = True
 _CONSIDER_IN_EQ12_ODOMETRY = _CONSIDER_IN_EQ12_HEADING.copy()
 _CONSIDER_IN_EQ12_ODOMETRY[[S.X_E, S.Y_E, S.EPS_R, S.EPS_L, S.TRACK]] = True
+
+# Measurement matrices of the two position/heading aids (constant; read-only).
+_H_EQ11 = np.zeros((1, S.SIZE))  # Eq. 11: d_theta_e - d_theta_g
+_H_EQ11[0, S.TH_E], _H_EQ11[0, S.TH_G] = 1.0, -1.0
+_H_EQ12 = np.zeros((2, S.SIZE))  # Eq. 12: (dx_e - dx_a, dy_e - dy_a)
+_H_EQ12[0, S.X_E], _H_EQ12[0, S.X_A] = 1.0, -1.0
+_H_EQ12[1, S.Y_E], _H_EQ12[1, S.Y_A] = 1.0, -1.0
+_EYE2 = np.eye(2)
+for _constant in (_H_EQ11, _H_EQ12, _EYE2):
+    _constant.flags.writeable = False
 
 _F_INDEX = (
     odometry_model.TRANSITION_INDEX + gyro_model.TRANSITION_INDEX + accel_model.TRANSITION_INDEX
@@ -672,7 +680,7 @@ def step(
         gyro_deweight=1.0 if gyro_ok else params.deweight_factor,
         accel_deweight=1.0 if accel_ok else params.deweight_factor,
     )
-    _, P = kalman.predict(_ZERO_ERROR, state.P, F, Q)
+    P = kalman.predict_covariance(state.P, F, Q)
     solutions = state.solutions
     if state.ticks == 0 and wheels_ok:
         # A filter started on a moving vehicle: the accelerometer's speed starts from the
@@ -766,16 +774,15 @@ def step(
                     solutions.y_e - (solutions.y_a + lead * math.sin(solutions.theta_g)),
                 ]
             )
-            H = np.zeros((2, S.SIZE))
-            H[0, S.X_E], H[0, S.X_A] = 1.0, -1.0
-            H[1, S.Y_E], H[1, S.Y_A] = 1.0, -1.0
+            H = _H_EQ12
             r = params.position_noise_floor_m**2 + params.wheel_resolution_m**2 / 6.0
+            R = _EYE2 * r
             x, P, st = kalman.update(
                 x,
                 P,
                 z,
                 H,
-                np.eye(2) * r,
+                R,
                 source="odometry_accelerometer_position",
                 t_ns=frame.t_ns,
                 consider=eq12_consider,
@@ -794,7 +801,7 @@ def step(
                     P,
                     z,
                     H,
-                    np.eye(2) * r,
+                    R,
                     source="odometry_accelerometer_position",
                     t_ns=frame.t_ns,
                     consider=eq12_consider,
@@ -930,8 +937,7 @@ def _heading_update(
     # The gyro heading is the heading of gyro_delay_s ago (its filters) less half a tick
     # (each rate sample is integrated over the tick that ends at it): advance it.
     z = np.array([sol.theta_e - (sol.theta_g + yaw_rate * heading_delay_s)])
-    H = np.zeros((1, S.SIZE))
-    H[0, S.TH_E], H[0, S.TH_G] = 1.0, -1.0
+    H = _H_EQ11
     r = params.heading_noise_floor_rad**2 + odometry_model.heading_quantisation_variance(
         params.wheel_resolution_m, track
     )

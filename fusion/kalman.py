@@ -16,6 +16,7 @@ the test ratio ``NIS / chi2_quantile(gate, dof)``; a ratio above 1 fails the gat
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from functools import lru_cache
 from typing import Any
@@ -82,10 +83,15 @@ def predict(x: Array, P: Array, F: Array, Q: Array) -> tuple[Array, Array]:
     In posd's error-state filter x is reset to zero after every feedback, so F x is
     usually zero; it is still computed so that the core is a general Kalman filter.
     """
-    x_new = np.dot(F, x)
-    P_new = np.dot(np.dot(F, P), F.T)
+    return F @ x, predict_covariance(P, F, Q)
+
+
+def predict_covariance(P: Array, F: Array, Q: Array) -> Array:
+    """The covariance half of :func:`predict`: F P F^T + Q (for an error-state filter,
+    whose state is zero between updates, the state half is zero work)."""
+    P_new: Array = F @ P @ F.T
     P_new += Q  # symmetric to rounding; every update re-symmetrises exactly
-    return x_new, P_new
+    return P_new
 
 
 def normalised_innovation_squared(nu: Array, S: Array) -> float:
@@ -126,7 +132,8 @@ def update(
         raise InvalidInputError(
             f"update({source!r}): H {H.shape} / R {R.shape} do not fit z ({m},) and x {x.shape}"
         )
-    if not np.isfinite(z).all():
+    observation = z.tolist()
+    if not all(map(math.isfinite, observation)):
         raise InvalidInputError(f"update({source!r}): observation is not finite: {z!r}")
     nu = z - H @ x
     PHt = P @ H.T
@@ -169,13 +176,15 @@ def update(
         if consider is not None:
             K[consider, :] = 0.0
         x = x + K @ nu
-        A = _identity(x.shape[0]) - np.dot(K, H)
-        P = np.dot(np.dot(A, P), A.T) + np.dot(np.dot(K, R), K.T)
-        P = 0.5 * (P + P.T)
+        A = _identity(x.shape[0]) - K @ H
+        KR = K * R[0, 0] if m == 1 else K @ R  # a scalar aid: one multiply
+        P = A @ P @ A.T + KR @ K.T
+        P = P + P.T
+        P *= 0.5
     status = UpdateStatus(
         source=source,
         t_ns=t_ns,
-        observation=tuple(z.tolist()),
+        observation=tuple(observation),
         innovation=tuple(nu.tolist()),
         innovation_variance=tuple(S.diagonal().tolist()),
         nis=nis,
