@@ -45,7 +45,10 @@ from services.audit.errors import AuditError, NotMcapError
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 _OP_SCHEMA, _OP_CHANNEL, _OP_MESSAGE = 0x03, 0x04, 0x05
 _RECORD_HEAD = struct.Struct("<BQ")
-_MESSAGE_HEAD = struct.Struct("<HIQQ")  # channel id, sequence, log_time, publish_time
+_SCAN_HEAD = struct.Struct("<BQH")
+"""a record's opcode and length and, for a message, its channel id"""
+_MESSAGE_TIMES = struct.Struct("<QQ")
+"""a message's log_time and publish_time (after channel id and sequence)"""
 
 RawMessage = tuple[str, int, int, bytes]
 """(topic, log_time_ns, publish_time_ns, payload bytes)"""
@@ -148,6 +151,18 @@ class McapLog:
         """Messages in file order (posd writes them in time order per tick), only of
         ``topics`` (None: all; a topic first seen in the file is matched by name). Stops
         quietly at the first torn record; :attr:`report` says how far it got."""
+        for batch in self.message_batches(topics, progress=progress):
+            yield from batch
+
+    def message_batches(
+        self,
+        topics: Iterable[str] | None = None,
+        *,
+        progress: ProgressFn | None = None,
+    ) -> Iterator[list[RawMessage]]:
+        """:meth:`messages` a chunk at a time: one list per chunk (the wanted messages of
+        one chunk in file order; a message outside any chunk is a list of one). Cheaper
+        per message than :meth:`messages` for a caller that loops over all of them."""
         wanted = None if topics is None else set(topics)
         report = ReadReport(str(self.path), _file_size(self.path))
         self.report = report
@@ -179,6 +194,7 @@ class McapLog:
                         f"{type(exc).__name__} after byte {report.bytes_recovered}: {detail}"
                     )
                     break
+                batch: list[RawMessage] | None = None
                 if isinstance(record, Chunk):
                     try:
                         data = _decompress(record)
@@ -186,12 +202,12 @@ class McapLog:
                         report.error = f"chunk at byte {report.bytes_recovered}: {exc}"
                         break
                     report.chunks += 1
-                    yield from self._scan_chunk(data, selected, on_channel, report)
+                    batch = self._scan_chunk(data, selected, on_channel, report)
                 elif isinstance(record, Message):
                     report.messages += 1
                     topic = selected.get(record.channel_id)
                     if topic is not None:
-                        yield topic, record.log_time, record.publish_time, record.data
+                        batch = [(topic, record.log_time, record.publish_time, record.data)]
                 elif isinstance(record, Channel):
                     on_channel(record)
                 elif isinstance(record, Schema):
@@ -204,6 +220,8 @@ class McapLog:
                     report.complete = True
                 elif isinstance(record, DataEnd):
                     pass
+                if batch:
+                    yield batch
                 report.bytes_recovered = fh.tell()
                 if progress is not None and report.bytes_recovered >= next_progress:
                     progress(report.bytes_recovered, report.file_size)
@@ -219,32 +237,66 @@ class McapLog:
         selected: dict[int, str],
         on_channel: Callable[[Channel], None],
         report: ReadReport,
-    ) -> Iterator[RawMessage]:
-        pos = 0
+    ) -> list[RawMessage]:
+        """The wanted messages of one decompressed chunk. One ``struct`` call reads a
+        record's opcode, length and (for a message) channel id; only a wanted message's
+        times and payload are read further."""
+        out: list[RawMessage] = []
+        append = out.append
         end = len(data)
-        head = _RECORD_HEAD.unpack_from
-        msg_head = _MESSAGE_HEAD.unpack_from
+        head = _SCAN_HEAD.unpack_from
+        times = _MESSAGE_TIMES.unpack_from
+        get = selected.get
         count = 0
+        pos = 0
+        fast_end = end - _SCAN_HEAD.size  # a whole scan head fits up to here
         while pos + 9 <= end:
-            opcode, length = head(data, pos)
-            body = pos + 9
-            nxt = body + length
-            if nxt > end:
-                report.error = f"record at chunk offset {pos} runs past its chunk"
-                break
+            if pos <= fast_end:
+                opcode, length, channel_id = head(data, pos)
+            else:  # the chunk's last few bytes: a record shorter than a scan head
+                opcode, length = _RECORD_HEAD.unpack_from(data, pos)
+                channel_id = -1
+            nxt = pos + 9 + length
             if opcode == _OP_MESSAGE:
                 count += 1
-                channel_id, _seq, log_time, publish_time = msg_head(data, body)
-                topic = selected.get(channel_id)
+                topic = get(channel_id)
                 if topic is not None:
-                    yield topic, log_time, publish_time, data[body + 22 : nxt]
+                    if nxt > end:
+                        break
+                    log_time, publish_time = times(data, pos + 15)
+                    append((topic, log_time, publish_time, data[pos + 31 : nxt]))
             elif opcode == _OP_CHANNEL:
-                on_channel(Channel.read(ReadDataStream(BytesIO(data[body:nxt]))))
+                if nxt > end:
+                    break
+                on_channel(Channel.read(ReadDataStream(BytesIO(data[pos + 9 : nxt]))))
             elif opcode == _OP_SCHEMA:
-                schema = Schema.read(ReadDataStream(BytesIO(data[body:nxt])))
+                if nxt > end:
+                    break
+                schema = Schema.read(ReadDataStream(BytesIO(data[pos + 9 : nxt])))
                 self.schemas[schema.id] = schema
             pos = nxt
+        if pos > end or pos + 9 <= end:
+            # a record runs past its chunk: find it (rare; the loop above does not track it)
+            pos, count = _overrun(data)
+            report.error = f"record at chunk offset {pos} runs past its chunk"
         report.messages += count
+        return out
+
+
+def _overrun(data: bytes) -> tuple[int, int]:
+    """(offset of the first record of ``data`` that runs past its end, message records
+    before it)."""
+    pos = 0
+    end = len(data)
+    messages = 0
+    while pos + 9 <= end:
+        opcode, length = _RECORD_HEAD.unpack_from(data, pos)
+        nxt = pos + 9 + length
+        if nxt > end:
+            break
+        messages += opcode == _OP_MESSAGE
+        pos = nxt
+    return pos, messages
 
 
 def check_is_mcap(path: Path) -> None:
@@ -290,8 +342,24 @@ def _decompress(chunk: Chunk) -> bytes:
     return data
 
 
+scan_json = json.JSONDecoder().scan_once
+"""the C scanner ``json.loads`` ends in, with ``json.loads``' default settings"""
+
+
 def decode(payload: bytes) -> Any:
-    """A posd message payload (JSON)."""
+    """A posd message payload (JSON): exactly ``json.loads(payload)`` (same value, same
+    errors), without its per-call detours for the common case, a UTF-8 JSON object with
+    nothing around it (the scanner is called directly); anything else goes through
+    ``json.loads``."""
+    if payload[:1] == b"{" and payload[1:2] != b"\x00":  # json.detect_encoding: UTF-8
+        try:
+            text = payload.decode("utf-8", "surrogatepass")
+            value, end = scan_json(text, 0)
+        except Exception:  # json.loads below raises the exact error
+            pass
+        else:
+            if end == len(text):
+                return value
     return json.loads(payload)
 
 

@@ -26,10 +26,10 @@ import math
 import os
 import sys
 import time
-from collections.abc import Iterator, Sequence
-from dataclasses import asdict, dataclass, field
+from collections.abc import Callable, Iterator, Sequence
+from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 from daq import messages as m
 from daq.pipeline import ChannelInfo, Pipeline, encoder_for_topic
@@ -38,7 +38,9 @@ from fusion.types import Pose2D, VehicleGeometry
 from hal.clock import WallClock
 from hal.types import ChannelKind, Reason, Role, Sample, Snapshot
 from services.audit.errors import AuditError, OutputError
-from services.audit.mcap_read import McapLog, ProgressFn, decode
+from services.audit.mcap_read import McapLog, ProgressFn, RawMessage, decode, scan_json
+
+T = TypeVar("T")
 
 STATE_TOPIC = "/estimate/state"
 PASS_THROUGH = ("/truth/pose", "/raw/can")
@@ -170,7 +172,12 @@ def recorded_snapshots(
     """``(Tick, Snapshot, other)`` per recorded tick from the raw topics, as
     :func:`daq.pipeline.snapshots_from_mcap`; ``other`` holds the messages of
     ``extra_topics`` seen since the previous tick (``(topic, log_time, payload)``).
-    Several logs (the rotated files of one run, in order) are read as one."""
+    Several logs (the rotated files of one run, in order) are read as one.
+
+    The hot loop of ``posd replay``'s reading (about 7 messages per tick): messages come a
+    chunk at a time, payloads are decoded as :func:`~services.audit.mcap_read.decode`
+    does, roles and reasons are looked up by value, and samples, snapshots and ticks are
+    built by :func:`_slots_builder` (the same objects as their constructors build)."""
     logs = [log] if isinstance(log, McapLog) else list(log)
     for one in logs:
         if not any(t.startswith("/raw/") and t != "/raw/can" for t in one.topics()):
@@ -178,41 +185,86 @@ def recorded_snapshots(
     seen = False
     current: int | None = None
     samples: dict[Role, Sample] = {}
+    faulty = False
     t_tick = 0
     other: list[tuple[str, int, bytes]] = []
-    counter_prefix = "/raw/counter/"
-    loads = decode
     extras = set(extra_topics)
-    for topic, log_time, payload in _chained(logs, extra_topics, progress):
-        if topic in extras:
-            other.append((topic, log_time, payload))
-            continue
-        seen = True
-        msg = loads(payload)
-        tick_index = msg["tick"]
-        if current is not None and tick_index != current:
-            yield _emit(current, t_tick, samples), _emit_snapshot(t_tick, samples), other
-            samples = {}
-            other = []
-        current = tick_index
-        role = Role(msg["role"])
-        is_counter = topic.startswith(counter_prefix)
-        value = msg["travel_m"] if is_counter else msg["value"]
-        t_tick = msg["t_ns"] + (0 if is_counter else msg.get("age_ns", 0))
-        samples[role] = Sample(
-            channel=msg["channel"],
-            role=role,
-            kind=ChannelKind.COUNTER if is_counter else ChannelKind.CODE,
-            raw=msg["raw"],
-            value=math.nan if value is None else float(value),
-            t_ns=msg["t_ns"],
-            valid=msg["valid"],
-            reason=Reason(msg["reason"]),
-            count=msg.get("count") if is_counter else None,
-            detail=msg.get("detail", ""),
-        )
+    counter_topic: dict[str, bool] = {}
+    scan, text_of, slow_decode = scan_json, bytes.decode, decode
+    roles, reasons = _ROLE_BY_VALUE, _REASON_BY_VALUE
+    counter_kind, code_kind, nan = ChannelKind.COUNTER, ChannelKind.CODE, math.nan
+    new_sample, new_snapshot, new_tick = _new_sample, _new_snapshot, _new_tick
+    for batch in _chained(logs, extra_topics, progress):
+        for topic, log_time, _publish_time, payload in batch:
+            if topic in extras:
+                other.append((topic, log_time, payload))
+                continue
+            seen = True
+            # decode(payload), inlined: the scanner directly when it takes the whole payload
+            try:
+                text = text_of(payload, "utf-8", "surrogatepass")
+                msg, end = scan(text, 0)
+                if end != len(text):
+                    msg = slow_decode(payload)
+            except Exception:  # decode raises the exact error json.loads would
+                msg = slow_decode(payload)
+            tick_index = msg["tick"]
+            if tick_index != current and current is not None:
+                faults = tuple(s for s in samples.values() if not s.valid) if faulty else ()
+                yield (
+                    new_tick(current, t_tick, t_tick, 0, 0, (), False),
+                    new_snapshot(t_tick, samples, None, 0, faults),
+                    other,
+                )
+                samples = {}
+                faulty = False
+                other = []
+            current = tick_index
+            role_value = msg["role"]
+            try:
+                role = roles[role_value]
+            except (KeyError, TypeError):
+                role = Role(role_value)
+            is_counter = counter_topic.get(topic)
+            if is_counter is None:
+                is_counter = counter_topic[topic] = topic.startswith("/raw/counter/")
+            if is_counter:
+                value = msg["travel_m"]
+                t_ns = msg["t_ns"]
+                t_tick = t_ns
+            else:
+                value = msg["value"]
+                t_ns = msg["t_ns"]
+                t_tick = t_ns + msg.get("age_ns", 0)
+            channel = msg["channel"]
+            raw = msg["raw"]
+            valid = msg["valid"]
+            reason_value = msg["reason"]
+            try:
+                reason = reasons[reason_value]
+            except (KeyError, TypeError):
+                reason = Reason(reason_value)
+            if not valid:
+                faulty = True
+            samples[role] = new_sample(
+                channel,
+                role,
+                counter_kind if is_counter else code_kind,
+                raw,
+                nan if value is None else float(value),
+                t_ns,
+                valid,
+                reason,
+                msg.get("count") if is_counter else None,
+                msg.get("detail", ""),
+            )
     if current is not None and samples:
-        yield _emit(current, t_tick, samples), _emit_snapshot(t_tick, samples), other
+        faults = tuple(s for s in samples.values() if not s.valid) if faulty else ()
+        yield (
+            new_tick(current, t_tick, t_tick, 0, 0, (), False),
+            new_snapshot(t_tick, samples, None, 0, faults),
+            other,
+        )
     if not seen:
         raise AuditError(
             f"{logs[0].path}: the /raw/* topics hold no samples (the backend delivered no data): "
@@ -220,9 +272,42 @@ def recorded_snapshots(
         )
 
 
+_ROLE_BY_VALUE: dict[object, Role] = {r.value: r for r in Role}
+_REASON_BY_VALUE: dict[object, Reason] = {r.value: r for r in Reason}
+
+
+def _slots_builder(cls: type[T]) -> Callable[..., T]:
+    """A positional constructor for the frozen, slotted dataclass ``cls`` that sets its
+    slots directly (what its generated ``__init__`` does through ``object.__setattr__``,
+    a third of the cost). Every field is passed; ``cls`` itself when it has a
+    ``__post_init__`` or is not a slotted dataclass (the builder would skip something).
+    """
+    names = tuple(f.name for f in fields(cls))  # type: ignore[arg-type]
+    slots = getattr(cls, "__slots__", ())
+    if hasattr(cls, "__post_init__") or tuple(slots) != names:
+        return cls
+    setters = [getattr(cls, name).__set__ for name in names]
+    new = object.__new__
+    scope: dict[str, Any] = {"new": new, "cls": cls}
+    scope.update({f"set_{k}": st for k, st in enumerate(setters)})
+    args = ", ".join(names)
+    body = "".join(f"    set_{k}(obj, {name})\n" for k, name in enumerate(names))
+    exec(f"def build({args}):\n    obj = new(cls)\n{body}    return obj\n", scope)
+    build: Callable[..., T] = scope["build"]
+    build.__doc__ = f"{cls.__name__}({args}), built slot by slot"
+    return build
+
+
+_new_sample = _slots_builder(Sample)
+_new_snapshot = _slots_builder(Snapshot)
+_new_tick = _slots_builder(Tick)
+
+
 def _chained(
     logs: list[McapLog], extra_topics: tuple[str, ...], progress: ProgressFn | None
-) -> Iterator[tuple[str, int, bytes]]:
+) -> Iterator[list[RawMessage]]:
+    """The raw topics and ``extra_topics`` of ``logs``, one after the other, a chunk's
+    messages at a time; progress over the bytes of all of them."""
     total = sum(log_file_size(one) for one in logs)
     done = 0
     for one in logs:
@@ -233,10 +318,9 @@ def _chained(
             if progress is not None:
                 progress(base + n, total)
 
-        for topic, log_time, _pub, payload in one.messages(
+        yield from one.message_batches(
             [*raw, *extra_topics], progress=step if progress is not None else None
-        ):
-            yield topic, log_time, payload
+        )
         done += log_file_size(one)
 
 
@@ -245,15 +329,6 @@ def log_file_size(log: McapLog) -> int:
         return log.path.stat().st_size
     except OSError:
         return 0
-
-
-def _emit(index: int, t_tick: int, samples: dict[Role, Sample]) -> Tick:
-    return Tick(index, t_tick, t_tick, 0, 0, (), False)
-
-
-def _emit_snapshot(t_tick: int, samples: dict[Role, Sample]) -> Snapshot:
-    faults = tuple(s for s in samples.values() if not s.valid)
-    return Snapshot(t_tick, dict(samples), None, 0, faults)
 
 
 # -- output --------------------------------------------------------------------------------
