@@ -191,6 +191,8 @@ def observability(drive: Drive, window_s: float = 1.0) -> dict[str, Any]:
         )
     design = np.column_stack([np.ones(m), speed])
     coef, se, sigma = _fit(design, diff)
+    duration_s = m * window_s
+    distance_m = float(np.sum(0.5 * (dl + dr)))
     bias_only = float(np.mean(diff))
     scale_only = float(np.dot(diff, speed) / np.dot(speed, speed))
     return {
@@ -210,6 +212,12 @@ def observability(drive: Drive, window_s: float = 1.0) -> dict[str, Any]:
             "right_minus_left_scale": float(-coef[1] * track),
             "right_minus_left_scale_se": float(se[1] * track),
         },
+        # What the fit leaves of the heading at the end (1 sigma), by either sensor: the
+        # gyro integrated with the fitted bias over the drive, or the wheels with the
+        # fitted right-left scale over its distance. The two errors are the same error
+        # seen twice (correlation above), so together they know no better than either.
+        "heading_sigma_at_end_from_gyro_deg": math.degrees(se[0]) * duration_s,
+        "heading_sigma_at_end_from_wheels_deg": math.degrees(se[1] * distance_m),
         "fit_bias_only_deg_s": math.degrees(bias_only),
         "fit_scale_only_right_minus_left": float(-scale_only * track),
         "growing_prefixes": prefixes,
@@ -257,9 +265,36 @@ def _yaw_rate_bias_deg_s(errors: dict[str, float]) -> float | None:
     return None
 
 
-def run_estimator(estimator: Any, drive: Drive) -> tuple[Track, dict[str, float], float]:
-    """Step ``estimator`` through the drive; returns its track, final sensor errors and
-    wall time (s). A step returns a Pose2D or an object with a ``.pose``."""
+def self_reported_sigma(output: Any) -> dict[str, float]:
+    """The filter's own final 1-sigma (from its covariance): heading (deg), position
+    (m, the larger axis of the x/y ellipse) and yaw-rate bias (deg/s); {} for an
+    estimator without a covariance."""
+    P = getattr(output, "covariance", None)
+    names = getattr(output, "state_names", None)
+    if P is None or names is None:
+        return {}
+    index = {str(n): i for i, n in enumerate(names)}
+    P = np.asarray(P)
+    out: dict[str, float] = {}
+    if "gyro_heading_error_rad" in index:
+        i = index["gyro_heading_error_rad"]
+        out["heading_deg"] = math.degrees(math.sqrt(max(float(P[i, i]), 0.0)))
+    if "gyro_bias_residual_rps" in index:
+        i = index["gyro_bias_residual_rps"]
+        out["yaw_rate_bias_deg_s"] = math.degrees(math.sqrt(max(float(P[i, i]), 0.0)))
+    if "odometry_x_error_m" in index and "odometry_y_error_m" in index:
+        ix, iy = index["odometry_x_error_m"], index["odometry_y_error_m"]
+        block = P[np.ix_([ix, iy], [ix, iy])]
+        out["position_m"] = math.sqrt(max(float(np.linalg.eigvalsh(block).max()), 0.0))
+    return out
+
+
+def run_estimator(
+    estimator: Any, drive: Drive
+) -> tuple[Track, dict[str, float], float, dict[str, float]]:
+    """Step ``estimator`` through the drive; returns its track, final sensor errors,
+    wall time (s) and its own final 1-sigma (:func:`self_reported_sigma`). A step returns
+    a Pose2D or an object with a ``.pose``."""
     poses = [drive.start]
     output: Any = None
     began = time.perf_counter()
@@ -268,7 +303,7 @@ def run_estimator(estimator: Any, drive: Drive) -> tuple[Track, dict[str, float]
         pose = getattr(output, "pose", output)
         poses.append(pose)
     elapsed = time.perf_counter() - began
-    return Track.from_poses(poses), _sensor_errors(output), elapsed
+    return Track.from_poses(poses), _sensor_errors(output), elapsed, self_reported_sigma(output)
 
 
 def error_model_params(overrides: dict[str, Any] | None = None) -> Any:
@@ -446,13 +481,15 @@ def evaluate(drive: Drive, diagnostics: bool = True, sensitivity: bool = True) -
     estimators, missing = make_estimators(drive)
     results: dict[str, Any] = {}
     for name, estimator in estimators.items():
-        track, errors, elapsed = run_estimator(estimator, drive)
+        track, errors, elapsed, sigma = run_estimator(estimator, drive)
         metrics = compare(track, truth)
         results[name] = {
             **_metrics_dict(metrics),
             "sensor_errors": errors,
             "wall_time_s": elapsed,
         }
+        if sigma:
+            results[name]["self_reported_sigma"] = sigma
 
     target_check: dict[str, Any] = dict(TARGETS)
     model = results.get("error_model")
@@ -560,6 +597,16 @@ def print_report(report: dict[str, Any], out: Any = None) -> None:
         for key, met in targets["met"].items():
             verdict = "MET" if met else "MISSED"
             say(f"  {key:<20s} measured {targets['measured'][key]!s:<24s} {verdict}")
+        sigma = report["estimators"].get("error_model", {}).get("self_reported_sigma")
+        if sigma:
+            say(
+                "  the filter's own 1-sigma at the end: heading "
+                f"{sigma.get('heading_deg', math.nan):.2f} deg, position "
+                f"{sigma.get('position_m', math.nan):.2f} m, yaw-rate bias "
+                f"{sigma.get('yaw_rate_bias_deg_s', math.nan):.3f} deg/s (the targets ask for "
+                f"{targets['error_model_abs_heading_error_deg_max']} deg and "
+                f"{targets['yaw_rate_bias_tolerance_deg_s']} deg/s)"
+            )
     diagnostics = report.get("diagnostics") or {}
     if diagnostics:
         say("\nError-model diagnostics (variants that explain the result; not results):")
@@ -612,6 +659,12 @@ def print_report(report: dict[str, Any], out: Any = None) -> None:
         f"{fit['right_minus_left_scale_se']:.5f}; if the wheels were perfect b = "
         f"{obs['fit_bias_only_deg_s']:+.4f} deg/s; correlation of the b and dk estimates "
         f"{obs['correlation_intercept_slope']:+.3f}"
+    )
+    say(
+        "  what this fit leaves of the heading at the end (1 sigma): "
+        f"{obs['heading_sigma_at_end_from_gyro_deg']:.2f} deg by the gyro with its fitted bias, "
+        f"{obs['heading_sigma_at_end_from_wheels_deg']:.2f} deg by the wheels with their fitted "
+        "scale difference"
     )
     for prefix in obs["growing_prefixes"]:
         say(
