@@ -6,7 +6,10 @@ the CSV flattening."""
 from __future__ import annotations
 
 import csv
+import dataclasses
+import json
 import math
+import multiprocessing
 import shutil
 from pathlib import Path
 
@@ -16,14 +19,17 @@ from hypothesis import strategies as st
 
 from daq import messages as m
 from daq.pipeline import snapshots_from_mcap
+from daq.sampler import Tick
+from hal.types import ChannelKind, Reason, Role, Sample, Snapshot
 from services.audit.errors import AuditError, NotMcapError
 from services.audit.export import EXTRA_COLUMN, _CsvTopic
 from services.audit.inspect import inspect_log, sigma_key
-from services.audit.mcap_read import McapLog
+from services.audit.mcap_read import McapLog, ReadReport, decode
 from services.audit.replay import (
     _tick_of,
     recorded_snapshots,
     replay_log,
+    replay_ticks,
     yaw_from_planar_quaternion,
 )
 from services.config import load_config
@@ -217,3 +223,202 @@ def daemon_log_other_run(tmp_path: Path) -> Path:
     Daemon(cfg, notifier=Notifier(None)).run()
     (path,) = out.glob("*.mcap")
     return path
+
+
+# -- the fast reading paths against the plain ones ----------------------------------------
+
+
+def _ticks_as_data(items: list) -> list:  # type: ignore[type-arg]
+    return [
+        (
+            tick,
+            snap.t_ns,
+            snap.truth,
+            snap.read_ns,
+            [repr(s) for s in snap.faults],
+            [(role, repr(s)) for role, s in snap.samples.items()],
+            other,
+        )
+        for tick, snap, other in items
+    ]
+
+
+def test_reading_in_a_second_process_gives_the_same_ticks(daemon_log: Path) -> None:
+    extra = ("/estimate/state", "/truth/pose", "/diagnostics")
+    inline_log, child_log = McapLog.open(daemon_log), McapLog.open(daemon_log)
+    seen: list[tuple[int, int]] = []
+    inline = list(recorded_snapshots(inline_log, extra))
+    via_child = list(
+        replay_ticks([child_log], extra, process=True, progress=lambda d, t: seen.append((d, t)))
+    )
+    assert len(inline) == 600 and _ticks_as_data(via_child) == _ticks_as_data(inline)
+    assert type(via_child[0][1].samples[Role.YAW_RATE]) is Sample
+    assert child_log.report == inline_log.report and child_log.report is not None
+    assert child_log.report.complete
+    assert seen and seen[-1] == (child_log.report.bytes_recovered, daemon_log.stat().st_size)
+    assert [d for d, _t in seen] == sorted(d for d, _t in seen)
+    assert not multiprocessing.active_children()
+
+
+def _raw_log(path: Path, payloads: list[bytes]) -> Path:
+    from mcap.writer import Writer
+
+    with open(path, "wb") as fh:
+        w = Writer(fh)
+        w.start()
+        sid = w.register_schema("posd.RawCode", "jsonschema", b"{}")
+        cid = w.register_channel("/raw/adc/gyro_z", "json", sid)
+        for k, payload in enumerate(payloads):
+            w.add_message(cid, k, payload, k)
+        w.finish()
+    return path
+
+
+def _code(tick: int, **over: object) -> bytes:
+    msg = {
+        "t_ns": 1000 + tick,
+        "tick": tick,
+        "channel": "gyro_z",
+        "role": "yaw_rate",
+        "raw": 512,
+        "value": 0.25,
+        "age_ns": 3,
+        "valid": True,
+        "reason": "ok",
+        "detail": "",
+    }
+    msg.update(over)
+    return json.dumps(msg).encode()
+
+
+@pytest.mark.parametrize(
+    ("bad", "error"),
+    [
+        (b'{"tick": 2, "role": ', json.JSONDecodeError),
+        (_code(2, role="nose"), ValueError),
+        (_code(2, reason="tired"), ValueError),
+        (b"[1, 2]", TypeError),
+    ],
+)
+def test_a_bad_payload_fails_the_same_way_in_the_reader_process(
+    tmp_path: Path, bad: bytes, error: type[Exception]
+) -> None:
+    path = _raw_log(tmp_path / "bad.mcap", [_code(0), _code(1, valid=False, reason="stale"), bad])
+    results = []
+    for process in (False, True):
+        got: list = []  # type: ignore[type-arg]
+        with pytest.raises(error) as info:
+            for item in replay_ticks([McapLog.open(path)], process=process):
+                got.append(item)
+        results.append((_ticks_as_data(got), type(info.value), str(info.value)))
+    assert results[0] == results[1]
+    assert len(results[0][0]) >= 1  # the ticks before the bad payload came out first
+    assert not multiprocessing.active_children()
+
+
+def test_the_reader_process_stops_when_the_replay_does(daemon_log: Path) -> None:
+    ticks = replay_ticks([McapLog.open(daemon_log)], process=True)
+    next(ticks)
+    ticks.close()
+    assert not multiprocessing.active_children()
+
+
+def test_no_samples_is_reported_from_the_reader_process(tmp_path: Path) -> None:
+    path = _raw_log(tmp_path / "empty.mcap", [])
+    with pytest.raises(AuditError, match="hold no samples"):
+        list(replay_ticks([McapLog.open(path)], process=True))
+
+
+def test_faults_and_kinds_of_rebuilt_samples(tmp_path: Path) -> None:
+    path = _raw_log(
+        tmp_path / "f.mcap",
+        [_code(0), _code(1, valid=False, reason="stale", value=None, detail="old"), _code(2)],
+    )
+    (_, s0, _), (t1, s1, _), (_, s2, _) = recorded_snapshots(McapLog.open(path))
+    assert s0.faults == () and s2.faults == ()
+    (fault,) = s1.faults
+    assert fault is s1.samples[Role.YAW_RATE] and fault.reason is Reason.STALE
+    assert math.isnan(fault.value) and fault.detail == "old" and fault.count is None
+    assert fault.kind is ChannelKind.CODE and s1.t_ns == 1001 + 3 and t1.index == 1
+    expected = Sample(
+        "gyro_z",
+        Role.YAW_RATE,
+        ChannelKind.CODE,
+        512,
+        math.nan,
+        1001,
+        False,
+        Reason.STALE,
+        None,
+        "old",
+    )
+    assert repr(fault) == repr(expected)
+
+
+@pytest.mark.parametrize(
+    "payload",
+    [
+        b'{"a": 1, "b": [1.5, null, true], "c": "\\u00e9"}',
+        b'  {"a": 1}',
+        b'{"a": 1}  ',
+        b'\xef\xbb\xbf{"a": 1}',
+        '{"a": "é"}'.encode("utf-16"),
+        '{"a": 2}'.encode("utf-16-le"),
+        b"[1, 2]",
+        b"7",
+        b'{"a": 1} {"b": 2}',
+        b'{"a": ',
+        b"{",
+        b"",
+        b'{"a": "\xff"}',
+        b'{"a": NaN, "b": -Infinity}',
+    ],
+)
+def test_decode_is_json_loads(payload: bytes) -> None:
+    def outcome(fn):  # type: ignore[no-untyped-def]
+        try:
+            return ("value", repr(fn(payload)))
+        except Exception as exc:
+            return (type(exc).__name__, str(exc))
+
+    assert outcome(decode) == outcome(json.loads)
+
+
+def test_slot_builders_build_what_the_constructors_build() -> None:
+    from services.audit.replay import _new_sample, _new_snapshot, _new_tick
+
+    args = ("enc_rl", Role.LEFT_WHEEL, ChannelKind.COUNTER, 7, 0.5, 9, True, Reason.OK, 7, "")
+    a, b = _new_sample(*args), Sample(*args)
+    assert type(a) is Sample and a == b and hash(a) == hash(b) and repr(a) == repr(b)
+    assert _new_tick(1, 2, 3, 4, 5, (6,), True) == Tick(1, 2, 3, 4, 5, (6,), True)
+    snap = _new_snapshot(5, {Role.LEFT_WHEEL: a}, None, 0, ())
+    assert snap == Snapshot(5, {Role.LEFT_WHEEL: a}, None, 0, ())
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        a.value = 1.0  # type: ignore[misc]
+
+
+def test_a_record_running_past_its_chunk_is_reported(tmp_path: Path) -> None:
+    import struct
+
+    log = McapLog(tmp_path / "none.mcap")
+    report = ReadReport(str(log.path), 0)
+
+    def message(channel: int, payload: bytes) -> bytes:
+        body = struct.pack("<HIQQ", channel, 0, 11, 12) + payload
+        return struct.pack("<BQ", 0x05, len(body)) + body
+
+    good = message(1, b"{}") + message(2, b"[]")
+    out = log._scan_chunk(good + message(1, b"xyz")[:-1], {1: "/a"}, lambda ch: None, report)
+    assert out == [("/a", 11, 12, b"{}")]
+    assert report.error == f"record at chunk offset {len(good)} runs past its chunk"
+    assert report.messages == 2
+    report2 = ReadReport(str(log.path), 0)
+    out = log._scan_chunk(
+        good + message(2, b"xyzw")[:-2] + b"\x05", {1: "/a"}, lambda ch: None, report2
+    )
+    assert out == [("/a", 11, 12, b"{}")] and report2.messages == 2
+    assert report2.error == f"record at chunk offset {len(good)} runs past its chunk"
+    report3 = ReadReport(str(log.path), 0)
+    out = log._scan_chunk(good + b"\x05\x00", {1: "/a", 2: "/b"}, lambda ch: None, report3)
+    assert out == [("/a", 11, 12, b"{}"), ("/b", 11, 12, b"[]")]
+    assert report3.messages == 2 and report3.error == ""

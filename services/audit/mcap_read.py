@@ -342,7 +342,7 @@ def _decompress(chunk: Chunk) -> bytes:
     return data
 
 
-scan_json = json.JSONDecoder().scan_once
+scan_json: Callable[[str, int], tuple[Any, int]] = json.JSONDecoder().scan_once  # type: ignore[attr-defined]
 """the C scanner ``json.loads`` ends in, with ``json.loads``' default settings"""
 
 

@@ -23,6 +23,7 @@ bit-identical; otherwise the position and heading deviation enter the max and RM
 from __future__ import annotations
 
 import math
+import operator
 import os
 import sys
 import time
@@ -276,11 +277,12 @@ _ROLE_BY_VALUE: dict[object, Role] = {r.value: r for r in Role}
 _REASON_BY_VALUE: dict[object, Reason] = {r.value: r for r in Reason}
 
 
-def _slots_builder(cls: type[T]) -> Callable[..., T]:
+def _slots_builder(cls: type[T], name: str) -> Callable[..., T]:
     """A positional constructor for the frozen, slotted dataclass ``cls`` that sets its
     slots directly (what its generated ``__init__`` does through ``object.__setattr__``,
     a third of the cost). Every field is passed; ``cls`` itself when it has a
     ``__post_init__`` or is not a slotted dataclass (the builder would skip something).
+    ``name``: the module-level name it is bound to (so that pickle finds it).
     """
     names = tuple(f.name for f in fields(cls))  # type: ignore[arg-type]
     slots = getattr(cls, "__slots__", ())
@@ -295,12 +297,14 @@ def _slots_builder(cls: type[T]) -> Callable[..., T]:
     exec(f"def build({args}):\n    obj = new(cls)\n{body}    return obj\n", scope)
     build: Callable[..., T] = scope["build"]
     build.__doc__ = f"{cls.__name__}({args}), built slot by slot"
+    build.__module__ = __name__
+    build.__name__ = build.__qualname__ = name
     return build
 
 
-_new_sample = _slots_builder(Sample)
-_new_snapshot = _slots_builder(Snapshot)
-_new_tick = _slots_builder(Tick)
+_new_sample = _slots_builder(Sample, "_new_sample")
+_new_snapshot = _slots_builder(Snapshot, "_new_snapshot")
+_new_tick = _slots_builder(Tick, "_new_tick")
 
 
 def _chained(
@@ -322,6 +326,164 @@ def _chained(
             [*raw, *extra_topics], progress=step if progress is not None else None
         )
         done += log_file_size(one)
+
+
+# -- reading in a second process ---------------------------------------------------------
+
+READER_BATCH_TICKS = 64
+"""ticks per message from the reader process (about 130 kB pickled)"""
+
+
+def reader_process_available() -> bool:
+    """Whether :func:`replay_ticks` can read in a forked process here: POSIX ``fork``,
+    and (Python >= 3.12, which warns about forking a multi-threaded process) one thread."""
+    import multiprocessing
+
+    if "fork" not in multiprocessing.get_all_start_methods():
+        return False
+    return sys.version_info < (3, 12) or _os_threads() == 1
+
+
+def _os_threads() -> int:
+    try:
+        with open("/proc/self/status", encoding="ascii") as fh:
+            for line in fh:
+                if line.startswith("Threads:"):
+                    return int(line.split()[1])
+    except (OSError, ValueError):
+        pass
+    import threading
+
+    return threading.active_count()
+
+
+def replay_ticks(
+    logs: Sequence[McapLog],
+    extra_topics: tuple[str, ...] = (),
+    *,
+    progress: ProgressFn | None = None,
+    process: bool | None = None,
+) -> Iterator[tuple[Tick, Snapshot, list[tuple[str, int, bytes]]]]:
+    """:func:`recorded_snapshots`, read in a second process (``process``: True; None:
+    when :func:`reader_process_available`): a forked child scans, decompresses and
+    decodes the file and sends the ticks here pickled in batches, so this process only
+    unpickles them (a third of the cost of reading) and the two run on two cores. The
+    same ticks, the same errors (the child's exception is raised here, after the ticks
+    read before it) and the same :attr:`McapLog.report` afterwards as in process."""
+    if process is None:
+        process = reader_process_available()
+    if not process:
+        yield from recorded_snapshots(logs, extra_topics, progress=progress)
+        return
+    import multiprocessing
+    import pickle
+
+    ctx = multiprocessing.get_context("fork")
+    receiver, sender = ctx.Pipe(duplex=False)
+    child = ctx.Process(
+        target=_reader_main,
+        args=(sender, list(logs), extra_topics, progress is not None),
+        name="posd-replay-reader",
+        daemon=True,
+    )
+    child.start()
+    sender.close()
+    loads = pickle.loads
+    try:
+        while True:
+            try:
+                kind, body, done = loads(receiver.recv_bytes())
+            except EOFError:
+                child.join(5.0)
+                raise AuditError(
+                    f"{logs[0].path}: the replay's reader process ended without a result "
+                    f"(exit code {child.exitcode})"
+                ) from None
+            if done is not None and progress is not None:
+                progress(*done)
+            if kind == "ticks":
+                yield from body
+            elif kind == "end":
+                for one, report in zip(logs, body, strict=True):
+                    one.report = report
+                return
+            else:
+                raise body
+    finally:
+        receiver.close()
+        if child.is_alive():
+            child.terminate()  # the consumer stopped early: the child may block on send
+        child.join(5.0)
+
+
+def _reader_main(
+    conn: Any, logs: list[McapLog], extra_topics: tuple[str, ...], with_progress: bool
+) -> None:
+    """The reader process: :func:`recorded_snapshots` into ``conn``, in batches of
+    :data:`READER_BATCH_TICKS` ``("ticks", [...], progress)``, then ``("end", reports,
+    progress)`` or ``("error", exception, progress)``."""
+    import io
+    import pickle
+
+    last: list[tuple[int, int] | None] = [None]
+
+    def on_progress(done: int, total: int) -> None:
+        last[0] = (done, total)
+
+    buffer = io.BytesIO()
+    pickler = pickle.Pickler(buffer, protocol=pickle.HIGHEST_PROTOCOL)
+    pickler.dispatch_table = _READER_PICKLING
+
+    def send(message: tuple[str, Any, Any]) -> None:
+        buffer.seek(0)
+        buffer.truncate()
+        pickler.clear_memo()
+        pickler.dump(message)
+        conn.send_bytes(buffer.getbuffer())
+
+    batch: list[tuple[Tick, Snapshot, list[tuple[str, int, bytes]]]] = []
+    try:
+        try:
+            for item in recorded_snapshots(
+                logs, extra_topics, progress=on_progress if with_progress else None
+            ):
+                batch.append(item)
+                if len(batch) >= READER_BATCH_TICKS:
+                    send(("ticks", batch, last[0]))
+                    batch = []
+                    last[0] = None
+        except Exception as exc:  # raised in the parent after the ticks before it
+            send(("ticks", batch, last[0]))
+            try:
+                pickle.dumps(exc)
+            except Exception:  # an exception that does not pickle: its text
+                exc = AuditError(f"{type(exc).__name__}: {exc}")
+            send(("error", exc, None))
+            return
+        send(("ticks", batch, None))
+        send(("end", [one.report for one in logs], last[0]))
+    except (BrokenPipeError, KeyboardInterrupt):
+        pass  # the parent stopped reading (or was interrupted): nothing to say
+    finally:
+        conn.close()
+
+
+def _reduce_by(builder: Callable[..., Any], cls: type) -> Callable[[Any], tuple[Any, Any]]:
+    values = operator.attrgetter(*(f.name for f in fields(cls)))
+
+    def reduce(obj: Any) -> tuple[Any, Any]:
+        return builder, values(obj)
+
+    return reduce
+
+
+_READER_PICKLING: dict[type, Callable[[Any], tuple[Any, Any]]] = {
+    Sample: _reduce_by(_new_sample, Sample),
+    Snapshot: _reduce_by(_new_snapshot, Snapshot),
+    Tick: _reduce_by(_new_tick, Tick),
+}
+"""samples, snapshots and ticks pickled as calls of their slot builders (unpickling
+them costs a quarter of their dataclass pickling)"""
 
 
 def log_file_size(log: McapLog) -> int:
@@ -567,9 +729,12 @@ def replay_log(
     out: str | os.PathLike[str] | None = None,
     progress: bool = False,
     continued: Sequence[str | os.PathLike[str]] = (),
+    reader_process: bool | None = None,
 ) -> ReplayResult:
     """Replay ``log_path`` (and ``continued``: the files a rotation continued it in, in
-    order); see the module docstring. Raises :class:`AuditError` for a user mistake."""
+    order); see the module docstring. ``reader_process``: read the log in a second
+    process (None: where one can be forked; see :func:`replay_ticks`). Raises
+    :class:`AuditError` for a user mistake."""
     log = McapLog.open(log_path)
     more = [McapLog.open(p) for p in continued]
     recorded = recorded_config(log)
@@ -646,7 +811,9 @@ def replay_log(
     started = time.perf_counter()
     completed = False
     try:
-        for tick, snapshot, other in recorded_snapshots(logs, extra, progress=bar):
+        for tick, snapshot, other in replay_ticks(
+            logs, extra, progress=bar, process=reader_process
+        ):
             for topic, log_time, payload in other:
                 if topic == STATE_TOPIC:
                     # the state record carries its tick index after a fixed prefix
