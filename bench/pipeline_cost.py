@@ -13,7 +13,7 @@ alike:
   returns the results recorded in the first pass (same outputs, no filter or baseline
   work): the pipeline's own cost (prefilters, the SensorFrame, record building);
 - ``process_replay``: as ``process_no_estimators`` with the pipeline built the way
-  ``posd replay`` builds it when it writes no file (``records="replay"``: only
+  ``posd replay`` builds it when it writes no file (``records="state"``: only
   ``/estimate/state`` and ``/diagnostics``), when the pipeline has that option;
 - ``encode``: every record of a tick encoded by its topic's encoder (what the MCAP
   writer thread does before the mcap record), and beside it the generic compact-JSON
@@ -129,13 +129,18 @@ def _time_encode(
         for topic, _t, msg in batch:
             encoders[topic](msg)
         out.append(clock() - t0)
-    # per message, by schema (a second pass, so the per-tick figure has no extra clocks)
+    # per message, by schema (a second pass, so the per-tick figure has no extra clocks;
+    # the best of 3 encodings of each message, so one preemption does not count)
     for batch in batches[:: max(1, len(batches) // 2000)]:
         for topic, _t, msg in batch:
             enc = encoders[topic]
-            t0 = clock()
-            enc(msg)
-            per_schema.setdefault(topic, []).append(clock() - t0)
+            best = None
+            for _ in range(3):
+                t0 = clock()
+                enc(msg)
+                dt = clock() - t0
+                best = dt if best is None or dt < best else best
+            per_schema.setdefault(topic, []).append(best or 0)
     return out
 
 
@@ -206,7 +211,7 @@ def measure(seconds: float, repeats: int) -> dict[str, Any]:
             canned.estimators.step = _canned(results)
             own += _time_process(canned, ticks)
             if has_replay_option:
-                lean = _pipeline(cfg, params, first, records="replay")
+                lean = _pipeline(cfg, params, first, records="state")
                 lean.estimators.step = _canned(results)
                 replay += _time_process(lean, ticks)
             topics = {t for batch in batches for t, _l, _m in batch}
@@ -282,13 +287,13 @@ def main(argv: list[str] | None = None) -> int:
         line("process w/o estimators", own),
     ]
     if r["process_replay"] is not None:
-        lines.append(line("  records='replay'", r["process_replay"]))
+        lines.append(line("  records='state'", r["process_replay"]))
     lines += [
         line("encode (per-schema)", r["encode"]),
         line("encode (generic JSON)", r["encode_generic"]),
         f"  {'':<26} encode speed-up {r['encode_ratio_median']:.2f}x (generic / per-schema)",
         line("write_many (thread CPU)", r["write"]),
-        "  per message (median us, per-schema vs generic):",
+        "  per message (median of the best of 3, us, per-schema vs generic):",
     ]
     for key, s in r["encode_per_schema"].items():
         lines.append(

@@ -19,6 +19,7 @@ import math
 from dataclasses import dataclass
 from typing import Any
 
+import numpy as np
 from pydantic import ValidationError
 
 from fusion.errors import FusionError, NumericalError
@@ -100,6 +101,10 @@ class Estimators:
                 self.baselines = dict(make_baselines(geometry))
         self.last_pose = start
         self.restarts = 0
+        self._covariance_takes: Any = None
+        """(flat indices of the pose block, n) once the fast path of
+        :meth:`covariance_lists` was checked against the output's properties; False
+        when it does not match them (the properties are used)"""
 
     def step(self, frame: SensorFrame) -> StepResult:
         poses: dict[str, Pose2D] = {}
@@ -123,3 +128,38 @@ class Estimators:
         if math.isfinite(pose.x_m) and math.isfinite(pose.y_m) and math.isfinite(pose.theta_rad):
             self.last_pose = pose
         return StepResult(output, poses)
+
+    def covariance_lists(self, output: Any) -> tuple[list[float], list[float]]:
+        """``(pose_covariance, covariance_diagonal)`` of a FusionOutput as lists of Python
+        floats: the values of its properties, read from its covariance matrix in two
+        numpy calls (the properties index it element by element, ~5 us a tick). The fast
+        path is checked bit for bit against the properties on the first output, and not
+        used if they differ."""
+        takes = self._covariance_takes
+        P = getattr(output, "covariance", None)
+        if takes is None:
+            takes = self._covariance_takes = _covariance_takes(output)
+        if takes and type(P) is np.ndarray and P.shape == (takes[1], takes[1]):
+            return P.take(takes[0]).tolist(), P.diagonal().tolist()
+        return list(output.pose_covariance), list(output.covariance_diagonal)
+
+
+def _covariance_takes(output: Any) -> tuple[Any, int] | bool:
+    """The fast path of :meth:`Estimators.covariance_lists` for this kind of output, or
+    False when it would not give exactly the properties' values."""
+    try:
+        from fusion.error_model import POSE_INDICES
+    except ImportError:
+        return False
+    P = getattr(output, "covariance", None)
+    if type(P) is not np.ndarray or P.ndim != 2 or P.shape[0] != P.shape[1]:
+        return False
+    n = P.shape[0]
+    flat = np.array([i * n + j for i in POSE_INDICES for j in POSE_INDICES], dtype=np.intp)
+    fast = (P.take(flat).tolist(), P.diagonal().tolist())
+    slow = (list(output.pose_covariance), list(output.covariance_diagonal))
+    same = all(
+        len(a) == len(b) and list(map(float.hex, a)) == list(map(float.hex, map(float, b)))
+        for a, b in zip(fast, slow, strict=True)
+    )
+    return (flat, n) if same else False

@@ -22,6 +22,8 @@ from __future__ import annotations
 import json
 import json.encoder
 import math
+import types
+import typing
 from functools import cache
 from importlib import resources
 from typing import Any, ClassVar
@@ -201,21 +203,35 @@ class JsonEncoder:
 
     schema_name, schema_encoding, schema_data: what the writer registers.
     message_encoding: the channel's message encoding.
+    fields: the message's shape as the builders make it (:data:`FieldSpec`, keys in
+        order); with it, :meth:`encode` runs a specialised encoder compiled for that
+        shape, which returns exactly the bytes of the generic encoder (any message of
+        another shape, key order or value type goes to the generic one). None: generic.
     """
 
-    __slots__ = ("_dumps", "message_encoding", "schema_data", "schema_encoding", "schema_name")
+    __slots__ = (
+        "_encode",
+        "fields",
+        "message_encoding",
+        "schema_data",
+        "schema_encoding",
+        "schema_name",
+    )
 
-    def __init__(self, schema_name: str, schema: dict[str, Any]) -> None:
+    def __init__(
+        self, schema_name: str, schema: dict[str, Any], fields: FieldSpec | None = None
+    ) -> None:
         self.schema_name = schema_name
         self.schema_encoding = SCHEMA_ENCODING
         self.message_encoding = MESSAGE_ENCODING
         self.schema_data = json.dumps(schema, separators=(",", ":")).encode()
-        self._dumps = _compact_dumps()
+        self.fields = fields
+        self._encode = generic_encode if fields is None else compile_encoder(fields)
 
     def encode(self, message: Any) -> bytes:
         """dict -> UTF-8 JSON; raises ValueError on NaN/inf (builders map them to None)
         and TypeError on a value JSON has no type for."""
-        return self._dumps(message).encode()
+        return self._encode(message)
 
     @property
     def schema(self) -> dict[str, Any]:
@@ -251,6 +267,189 @@ def _compact_dumps() -> Any:
     return dumps
 
 
+_dumps = _compact_dumps()
+
+
+def generic_encode(message: Any) -> bytes:
+    """The generic compact JSON of any value (``separators=(",", ":")``, ASCII with
+    escapes, insertion order, NaN/inf refused with ValueError): the reference every
+    specialised encoder's bytes equal."""
+    data: bytes = _dumps(message).encode()
+    return data
+
+
+# -- specialised encoders ---------------------------------------------------------------
+#
+# A message's shape is a FieldSpec: ("obj", ((key, spec), ...)) with leaves "int",
+# "float", "str", "bool", "int?", "float?", "str?" (None allowed), "any" (encoded
+# generically), ("list", leaf) and ("map", "float") (dict[str, float]). The compiled
+# encoder checks the shape in one pass (exact dict/list types, the key order, exact int /
+# float / str / bool types, finite floats) and formats the whole message with one
+# %-format of a template whose keys are pre-encoded; floats use float.__repr__ (what the
+# C encoder uses), ints int.__repr__, strings the C encoder's own string escaper. A
+# message that does not match falls back to the generic encoder, so the bytes (and the
+# ValueError / TypeError for NaN, inf or a foreign type) are always the generic ones.
+
+FieldSpec = Any
+"""("obj", ((key, spec), ...)) | leaf | ("list", leaf) | ("map", "float")"""
+
+_escape = json.encoder.encode_basestring_ascii
+
+_LEAF_CHECK = {
+    "int": "type({v}) is int",
+    "float": "(type({v}) is float and {v} - {v} == 0.0)",
+    "str": "type({v}) is str",
+    "bool": "({v} is True or {v} is False)",
+    "int?": "({v} is None or type({v}) is int)",
+    "float?": "({v} is None or (type({v}) is float and {v} - {v} == 0.0))",
+    "str?": "({v} is None or type({v}) is str)",
+}
+_LEAF_FORMAT = {
+    "int": ("%d", "{v}"),
+    "float": ("%r", "{v}"),
+    "str": ("%s", "_escape({v})"),
+    "bool": ("%s", '("true" if {v} else "false")'),
+    "int?": ("%s", '("null" if {v} is None else {v})'),
+    "float?": ("%s", '("null" if {v} is None else _repr({v}))'),
+    "str?": ("%s", '("null" if {v} is None else _escape({v}))'),
+}
+
+
+_CONTAINERS = frozenset({("list", "float?"), ("list", "float"), ("list", "int"), ("map", "float")})
+"""container shapes: encoded by the C encoder itself (its per-element cost is below any
+check made in Python; the float reprs dominate)"""
+
+
+def compile_encoder(spec: FieldSpec) -> Any:
+    """``message -> bytes`` specialised for messages of shape ``spec`` (see above);
+    byte for byte the generic encoder's output for every input."""
+    if not (isinstance(spec, tuple) and spec[0] == "obj"):
+        raise ValueError(f"a message spec must be an ('obj', fields) tuple, got {spec!r}")
+    namespace: dict[str, Any] = {
+        "_escape": _escape,
+        "_repr": float.__repr__,
+        "_dumps": _dumps,
+        "_generic": generic_encode,
+    }
+    lines = ["def encode(m):"]
+    checks: list[str] = []
+    template: list[str] = []
+    args: list[str] = []
+    counter = 0
+    depth = 1
+
+    def walk(node: FieldSpec, var: str) -> None:
+        nonlocal counter, depth
+        if isinstance(node, tuple) and node[0] == "obj":
+            keys = tuple(k for k, _ in node[1])
+            name = f"_K{len(namespace)}"
+            namespace[name] = keys
+            lines.append("    " * depth + f"if type({var}) is dict and tuple({var}) == {name}:")
+            depth += 1
+            template.append("{")
+            for i, (key, sub) in enumerate(node[1]):
+                counter += 1
+                child = f"v{counter}"
+                lines.append("    " * depth + f"{child} = {var}[{key!r}]")
+                template.append(("," if i else "") + _escape(key).replace("%", "%%") + ":")
+                walk(sub, child)
+            template.append("}")
+            return
+        if node in _LEAF_CHECK:
+            checks.append(_LEAF_CHECK[node].format(v=var))
+            fmt, expr = _LEAF_FORMAT[node]
+        elif node == "any" or (isinstance(node, tuple) and node in _CONTAINERS):
+            fmt, expr = "%s", "_dumps({v})"
+        else:
+            raise ValueError(f"unknown field spec {node!r}")
+        template.append(fmt)
+        args.append(expr.format(v=var))
+
+    walk(spec, "m")
+    namespace["_TEMPLATE"] = "".join(template)
+    condition = " and ".join(checks) or "True"
+    lines.append("    " * depth + f"if {condition}:")
+    arg_tuple = ", ".join(args) + ("," if len(args) == 1 else "")
+    lines.append("    " * (depth + 1) + f"return (_TEMPLATE % ({arg_tuple})).encode()")
+    lines.append("    return _generic(m)")
+    source = "\n".join(lines) + "\n"
+    exec(compile(source, "<posd specialised encoder>", "exec"), namespace)
+    encode: Any = namespace["encode"]
+    encode.__doc__ = "specialised compact-JSON encoder (generated)\n\n" + source
+    return encode
+
+
+def _containers(spec: FieldSpec) -> int:
+    if isinstance(spec, tuple) and spec[0] == "obj":
+        return sum(_containers(sub) for _key, sub in spec[1])
+    return 1 if isinstance(spec, tuple) else 0
+
+
+def model_fields_spec(model: type[BaseModel]) -> FieldSpec:
+    """The FieldSpec of a posd pydantic model (its fields in declaration order, which is
+    the builders' key order)."""
+    fields = []
+    for name, info in model.model_fields.items():
+        fields.append((name, _annotation_spec(info.annotation)))
+    return ("obj", tuple(fields))
+
+
+def _annotation_spec(annotation: Any) -> FieldSpec:
+    leaf = {int: "int", float: "float", str: "str", bool: "bool"}
+    if annotation in leaf:
+        return leaf[annotation]
+    args = typing.get_args(annotation)
+    origin = typing.get_origin(annotation)
+    if origin in (types.UnionType, typing.Union) and len(args) == 2 and type(None) in args:
+        other = args[0] if args[1] is type(None) else args[1]
+        if other in leaf and other is not bool:
+            return leaf[other] + "?"
+    if origin is list and len(args) == 1:
+        inner = _annotation_spec(args[0])
+        if ("list", inner) in _CONTAINERS:
+            return ("list", inner)
+    if origin is dict and args == (str, float):
+        return ("map", "float")
+    return "any"
+
+
+_STAMP = ("obj", (("sec", "int"), ("nsec", "int")))
+_VECTOR3 = ("obj", (("x", "float"), ("y", "float"), ("z", "float")))
+_QUATERNION = ("obj", (("x", "float"), ("y", "float"), ("z", "float"), ("w", "float")))
+FOXGLOVE_FIELDS: dict[str, FieldSpec] = {
+    POSE_IN_FRAME: (
+        "obj",
+        (
+            ("timestamp", _STAMP),
+            ("frame_id", "str"),
+            ("pose", ("obj", (("position", _VECTOR3), ("orientation", _QUATERNION)))),
+        ),
+    ),
+    FRAME_TRANSFORM: (
+        "obj",
+        (
+            ("timestamp", _STAMP),
+            ("parent_frame_id", "str"),
+            ("child_frame_id", "str"),
+            ("translation", _VECTOR3),
+            ("rotation", _QUATERNION),
+        ),
+    ),
+    LOG: (
+        "obj",
+        (
+            ("timestamp", _STAMP),
+            ("level", "int"),
+            ("message", "str"),
+            ("name", "str"),
+            ("file", "str"),
+            ("line", "int"),
+        ),
+    ),
+}
+"""the shapes :func:`pose_in_frame`, :func:`frame_transform` and :func:`log_record` build"""
+
+
 @cache
 def foxglove_schema(name: str) -> dict[str, Any]:
     """The official Foxglove JSON Schema for ``name`` (e.g. ``foxglove.PoseInFrame``)."""
@@ -263,10 +462,15 @@ def foxglove_schema(name: str) -> dict[str, Any]:
 def encoder_for(schema_name: str) -> JsonEncoder:
     """The shared encoder of a posd or Foxglove schema name."""
     if schema_name in _FOXGLOVE_FILES:
-        return JsonEncoder(schema_name, foxglove_schema(schema_name))
+        return JsonEncoder(schema_name, foxglove_schema(schema_name), FOXGLOVE_FIELDS[schema_name])
     for model in POSD_MESSAGES:
         if model.schema_name == schema_name:
-            return JsonEncoder(schema_name, model.model_json_schema())
+            spec = model_fields_spec(model)
+            if _containers(spec) > 1:
+                # mostly floats in lists and maps (/estimate/state, /fusion/status/*): the
+                # C encoder's own walk is as fast as it gets; a template gains nothing
+                spec = None
+            return JsonEncoder(schema_name, model.model_json_schema(), spec)
     raise KeyError(f"unknown message schema {schema_name!r}")
 
 
@@ -299,12 +503,29 @@ def pose_in_frame(
     wall_ns: int, frame_id: str, x_m: float, y_m: float, theta_rad: float
 ) -> dict[str, Any]:
     """``foxglove.PoseInFrame`` of a planar pose (z = 0, rotation about z by theta)."""
+    sec, nsec = divmod(wall_ns, 1_000_000_000)
+    return stamped_pose_in_frame(sec, nsec, frame_id, x_m, y_m, theta_rad)
+
+
+def stamped_pose_in_frame(
+    sec: int, nsec: int, frame_id: str, x_m: float, y_m: float, theta_rad: float
+) -> dict[str, Any]:
+    """:func:`pose_in_frame` with the stamp split already (``divmod(wall_ns, 10**9)``;
+    one split serves all of a tick's poses)."""
+    # _num inlined for exact finite floats (this builder runs ~7 times a tick)
+    if not (type(x_m) is float and x_m - x_m == 0.0):
+        x_m = _num(x_m)
+    if not (type(y_m) is float and y_m - y_m == 0.0):
+        y_m = _num(y_m)
+    if not (type(theta_rad) is float and theta_rad - theta_rad == 0.0):
+        theta_rad = _num(theta_rad)
+    half = 0.5 * theta_rad
     return {
-        "timestamp": stamp(wall_ns),
+        "timestamp": {"sec": sec, "nsec": nsec},
         "frame_id": frame_id,
         "pose": {
-            "position": {"x": _num(x_m), "y": _num(y_m), "z": 0.0},
-            "orientation": _quaternion_z(_num(theta_rad)),
+            "position": {"x": x_m, "y": y_m, "z": 0.0},
+            "orientation": {"x": 0.0, "y": 0.0, "z": _sin(half), "w": _cos(half)},
         },
     }
 
@@ -313,13 +534,24 @@ def frame_transform(
     wall_ns: int, parent: str, child: str, x_m: float, y_m: float, theta_rad: float
 ) -> dict[str, Any]:
     """``foxglove.FrameTransform`` placing ``child`` in ``parent``."""
+    sec, nsec = divmod(wall_ns, 1_000_000_000)
+    if not (type(x_m) is float and x_m - x_m == 0.0):
+        x_m = _num(x_m)
+    if not (type(y_m) is float and y_m - y_m == 0.0):
+        y_m = _num(y_m)
+    if not (type(theta_rad) is float and theta_rad - theta_rad == 0.0):
+        theta_rad = _num(theta_rad)
+    half = 0.5 * theta_rad
     return {
-        "timestamp": stamp(wall_ns),
+        "timestamp": {"sec": sec, "nsec": nsec},
         "parent_frame_id": parent,
         "child_frame_id": child,
-        "translation": {"x": _num(x_m), "y": _num(y_m), "z": 0.0},
-        "rotation": _quaternion_z(_num(theta_rad)),
+        "translation": {"x": x_m, "y": y_m, "z": 0.0},
+        "rotation": {"x": 0.0, "y": 0.0, "z": _sin(half), "w": _cos(half)},
     }
+
+
+_sin, _cos = math.sin, math.cos
 
 
 def log_record(

@@ -17,6 +17,8 @@ import math
 import time
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
+from dataclasses import fields as dataclass_fields
+from time import perf_counter_ns
 from typing import Any
 
 from daq import messages as m
@@ -33,6 +35,13 @@ NON_FAULT_EVENTS = frozenset({"zero_velocity"})
 
 NAV_FRAME = "odom"
 BODY_FRAME = "base_link"
+
+RECORDS_ALL = "all"
+"""Pipeline(records=...): every topic of a tick (the daemon, ``posd replay --out``)"""
+RECORDS_STATE = "state"
+"""Pipeline(records=...): only ``/estimate/state`` and ``/diagnostics`` (``posd replay``
+comparing estimates without writing a file); the estimates, the stats and the
+diagnostics are exactly those of RECORDS_ALL"""
 
 _UNITS = {
     Role.YAW_RATE: "rad/s",
@@ -152,6 +161,9 @@ class Pipeline:
     stale_after_ns: a sample older than this at its tick is invalid ('stale'); None: off.
     has_truth: write ``/truth/pose``.
     on_diagnostic: also called with (level, text) for each ``/diagnostics`` record.
+    records: RECORDS_ALL (every topic) or RECORDS_STATE (only ``/estimate/state`` and
+        ``/diagnostics``: what a replay that writes no file compares; the per-tick work
+        left out is building the other records, nothing that feeds the estimators).
     """
 
     def __init__(
@@ -170,7 +182,14 @@ class Pipeline:
         has_can: bool = False,
         baselines: bool = True,
         on_diagnostic: Callable[[int, str], None] | None = None,
+        records: str = RECORDS_ALL,
     ) -> None:
+        if records not in (RECORDS_ALL, RECORDS_STATE):
+            raise ValueError(
+                f"Pipeline records must be {RECORDS_ALL!r} or {RECORDS_STATE!r}, got {records!r}"
+            )
+        self.records = records
+        self._all_records = records == RECORDS_ALL
         self.channels = {c.role: c for c in channels}
         self.code_label = code_label
         self.geometry = geometry
@@ -203,12 +222,17 @@ class Pipeline:
             name: f"/baseline/{name}/pose" for name in self.estimators.baselines
         }
         self._prev_t_ns: int | None = None
-        self._travel: dict[Role, float] = {}
+        self._period_s = period_ns / 1e9
+        self._slots: dict[Role, _RoleSlot] = {}
+        for role in self.channels:
+            self._slot(role)
+        self._left_is_speed = self._is_speed(Role.LEFT_WHEEL)
+        self._right_is_speed = self._is_speed(Role.RIGHT_WHEEL)
+        self._status_topics: dict[str, str] = {}
         self._held_speed: dict[Role, tuple[float, int]] = {}
         """bus wheel speeds: (m/s, sample t_ns) of the last valid sample, per wheel"""
         self._speed_distance: dict[Role, float] = {}
         self._filtered: dict[Role, float] = {}
-        self._channel_state: dict[Role, Reason] = {}
         self._open_events: dict[tuple[str, str, int], Any] = {}
         self._prev_pose: Pose2D | None = None
         self._prev_truth: tuple[float, float] | None = None
@@ -222,6 +246,10 @@ class Pipeline:
         each file lists every channel even before its first message)."""
         enc = m.encoder_for
         topics: dict[str, Encoder] = {}
+        if not self._all_records:
+            topics["/estimate/state"] = enc(m.StateMessage.schema_name)
+            topics["/diagnostics"] = enc(m.LOG)
+            return topics
         for role, topic in self._raw_topics.items():
             kind = self.channels[role].kind
             topics[topic] = enc(
@@ -255,7 +283,13 @@ class Pipeline:
     def reset_counters(self) -> None:
         """Forget the counters' last cumulative travel (after a backend reopen the new
         device's counts start afresh; the first tick after it contributes no travel)."""
-        self._travel.clear()
+        for slot in self._slots.values():
+            slot.travel = None
+
+    def _is_speed(self, role: Role) -> bool:
+        """A wheel configured as a bus speed (a code channel), not a counter."""
+        channel = self.channels.get(role)
+        return channel is not None and channel.kind is ChannelKind.CODE
 
     # -- diagnostics -----------------------------------------------------------------
 
@@ -281,14 +315,12 @@ class Pipeline:
     ) -> list[Record]:
         """Records for one tick. ``snapshot`` None: the read failed (no sensor data this
         tick; the timing record and diagnostics are still written)."""
-        started = time.perf_counter_ns()
+        started = perf_counter_ns()
         records: list[Record] = self._pending_diagnostics
         self._pending_diagnostics = []
         off = self.wall_offset_ns
         t_ns = snapshot.t_ns if snapshot is not None else tick.deadline_ns
-        wall_t = t_ns + off
-        stats = self.stats
-        stats.ticks += 1
+        self.stats.ticks += 1
         if tick.missed_slots:
             first, last = tick.missed_slots[0], tick.missed_slots[-1]
             span = f"slot {first}" if first == last else f"slots {first}..{last}"
@@ -302,163 +334,200 @@ class Pipeline:
                 )
             )
         if snapshot is not None:
-            records.extend(self._process_snapshot(tick, snapshot, t_ns, wall_t))
-        process_ns = time.perf_counter_ns() - started
-        records.append(
-            (
-                "/daq/timing",
-                tick.wake_ns + off,
-                {
-                    "tick": tick.index,
-                    "deadline_ns": tick.deadline_ns,
-                    "wake_ns": tick.wake_ns,
-                    "lateness_ns": tick.lateness_ns,
-                    "late": tick.late,
-                    "missed_slots": list(tick.missed_slots),
-                    "late_total": timing.late_total,
-                    "missed_total": timing.missed_total,
-                    "overruns_total": timing.overruns_total,
-                    "hal_read_ns": timing.hal_read_ns,
-                    "process_ns": process_ns,
-                    "queue_depth": timing.queue_depth,
-                    "dropped_total": timing.dropped_total,
-                },
+            self._process_snapshot(tick, snapshot, t_ns, t_ns + off, records)
+        if self._all_records:
+            process_ns = perf_counter_ns() - started
+            records.append(
+                (
+                    "/daq/timing",
+                    tick.wake_ns + off,
+                    {
+                        "tick": tick.index,
+                        "deadline_ns": tick.deadline_ns,
+                        "wake_ns": tick.wake_ns,
+                        "lateness_ns": tick.lateness_ns,
+                        "late": tick.late,
+                        "missed_slots": list(tick.missed_slots),
+                        "late_total": timing.late_total,
+                        "missed_total": timing.missed_total,
+                        "overruns_total": timing.overruns_total,
+                        "hal_read_ns": timing.hal_read_ns,
+                        "process_ns": process_ns,
+                        "queue_depth": timing.queue_depth,
+                        "dropped_total": timing.dropped_total,
+                    },
+                )
             )
-        )
         return records
 
-    def _sample_ok(self, sample: Sample, t_ns: int) -> tuple[bool, Reason, str]:
-        if not sample.valid:
-            return False, sample.reason, sample.detail
-        if self.stale_after_ns is not None and t_ns - sample.t_ns > self.stale_after_ns:
-            age = (t_ns - sample.t_ns) / 1e6
-            return False, Reason.STALE, f"{age:.1f} ms old at its tick (daemon stale limit)"
-        return True, Reason.OK, ""
+    def _slot(self, role: Role) -> _RoleSlot:
+        """The per-role constants and state (made on first sight of an unconfigured role)."""
+        slot = self._slots.get(role)
+        if slot is None:
+            channel = self.channels.get(role)
+            slot = _RoleSlot(
+                role,
+                None if channel is None else raw_topic(channel, self.code_label),
+                self.prefilters.get(role),
+            )
+            self._slots[role] = slot
+        return slot
 
     def _process_snapshot(
-        self, tick: Tick, snapshot: Snapshot, t_ns: int, wall_t: int
-    ) -> list[Record]:
-        records: list[Record] = []
+        self, tick: Tick, snapshot: Snapshot, t_ns: int, wall_t: int, records: list[Record]
+    ) -> None:
+        # The hot path (100 Hz, and every tick of a replay): locals, no per-sample calls
+        # on the common path, finiteness as ``v - v == 0.0`` (False for NaN and inf).
+        append = records.append
+        full = self._all_records
         off = self.wall_offset_ns
         index = tick.index
-        dt_s = self.period_ns / 1e9 if self._prev_t_ns is None else (t_ns - self._prev_t_ns) / 1e9
+        prev_t = self._prev_t_ns
+        dt_s = self._period_s if prev_t is None else (t_ns - prev_t) / 1e9
         if dt_s <= 0.0:
-            dt_s = self.period_ns / 1e9
+            dt_s = self._period_s
         self._prev_t_ns = t_ns
         values: dict[Role, float] = {}
         valid: dict[Role, bool] = {}
+        stale_after = self.stale_after_ns
+        slots = self._slots
         for role, sample in snapshot.samples.items():
-            ok, reason, detail = self._sample_ok(sample, t_ns)
-            # raw record
-            if sample.kind is ChannelKind.COUNTER:
-                raw_msg: dict[str, Any] = {
-                    "t_ns": sample.t_ns,
-                    "tick": index,
-                    "channel": sample.channel,
-                    "role": role.value,
-                    "raw": sample.raw,
-                    "count": sample.count,
-                    "travel_m": m.finite_or_none(sample.value),
-                    "valid": sample.valid,
-                    "reason": sample.reason.value,
-                    "detail": sample.detail,
-                }
+            slot = slots.get(role) or self._slot(role)
+            v = sample.value
+            if type(v) is not float:
+                v = _as_float(v)
+            finite = v - v == 0.0
+            sample_t = sample.t_ns
+            if not sample.valid:
+                ok = False
+                reason = sample.reason
+                detail = sample.detail
+            elif stale_after is not None and t_ns - sample_t > stale_after:
+                ok = False
+                reason = _STALE
+                detail = f"{(t_ns - sample_t) / 1e6:.1f} ms old at its tick (daemon stale limit)"
             else:
-                raw_msg = {
-                    "t_ns": sample.t_ns,
-                    "tick": index,
-                    "channel": sample.channel,
-                    "role": role.value,
-                    "raw": sample.raw,
-                    "value": m.finite_or_none(sample.value),
-                    "age_ns": t_ns - sample.t_ns,
-                    "valid": sample.valid,
-                    "reason": sample.reason.value,
-                    "detail": sample.detail,
-                }
-            topic = self._raw_topics.get(role)
-            if topic is not None:
-                records.append((topic, sample.t_ns + off, raw_msg))
+                ok = True
+                reason = _OK
+                detail = ""
+            counter = sample.kind is _COUNTER
+            if full and slot.raw_topic is not None:
+                if counter:
+                    raw_msg: dict[str, Any] = {
+                        "t_ns": sample_t,
+                        "tick": index,
+                        "channel": sample.channel,
+                        "role": slot.name,
+                        "raw": sample.raw,
+                        "count": sample.count,
+                        "travel_m": v if finite else None,
+                        "valid": sample.valid,
+                        "reason": sample.reason._value_,
+                        "detail": sample.detail,
+                    }
+                else:
+                    raw_msg = {
+                        "t_ns": sample_t,
+                        "tick": index,
+                        "channel": sample.channel,
+                        "role": slot.name,
+                        "raw": sample.raw,
+                        "value": v if finite else None,
+                        "age_ns": t_ns - sample_t,
+                        "valid": sample.valid,
+                        "reason": sample.reason._value_,
+                        "detail": sample.detail,
+                    }
+                append((slot.raw_topic, sample_t + off, raw_msg))
             # fault episodes
-            previous = self._channel_state.get(role, Reason.OK)
             if not ok:
                 self.stats.invalid_samples += 1
-            if reason is not previous:
-                self._channel_state[role] = reason
-                if not ok and previous is Reason.OK:
-                    self.stats.sensor_faults += 1
-                if ok:
-                    text = f"{role.value} ({sample.channel}) recovered"
-                    level = m.LOG_INFO
-                else:
-                    text = f"{role.value} ({sample.channel}) invalid: {reason.value}"
-                    text += f": {detail}" if detail else ""
-                    level = m.LOG_WARNING
-                records.append(self.diagnostic(t_ns, level, text, "posd.sensor"))
+            if reason is not slot.reason:
+                append(self._episode(slot, sample, reason, ok, detail, t_ns))
             # physical value before the prefilter
-            if role in (Role.LEFT_WHEEL, Role.RIGHT_WHEEL):
-                if sample.kind is ChannelKind.COUNTER:
-                    prev = self._travel.get(role)
-                    if ok and math.isfinite(sample.value):
-                        self._travel[role] = sample.value
-                        value = 0.0 if prev is None else sample.value - prev
+            if slot.wheel:
+                if counter:
+                    prev = slot.travel
+                    if ok and finite:
+                        slot.travel = v
+                        value = 0.0 if prev is None else v - prev
                     else:
-                        value = math.nan
+                        value = _NAN
                     unit = "m"
                 else:  # a wheel speed from a bus
-                    value = sample.value if ok else math.nan
+                    value = v if ok else _NAN
                     unit = "m/s"
                     self._speed_distance[role] = self._held_speed_distance(
                         role, sample, ok, t_ns, dt_s
                     )
                 filtered = value
             else:
-                value = sample.value
-                unit = _UNITS.get(role, "")
-                pf = self.prefilters.get(role)
-                if ok and math.isfinite(value):
-                    filtered = pf.step(value) if pf is not None else value
+                value = v
+                unit = slot.unit
+                if ok and finite:
+                    pf = slot.prefilter
+                    filtered = pf.step(v) if pf is not None else v
                     self._filtered[role] = filtered
                 else:
-                    filtered = math.nan
-            ok = ok and math.isfinite(filtered)
+                    filtered = _NAN
+            filtered_finite = filtered - filtered == 0.0
+            ok = ok and filtered_finite
             values[role] = filtered
             valid[role] = ok
-            records.append(
-                (
-                    self._sensor_topics[role],
-                    wall_t,
-                    {
-                        "t_ns": t_ns,
-                        "tick": index,
-                        "role": role.value,
-                        "unit": unit,
-                        "value": m.finite_or_none(value),
-                        "filtered": m.finite_or_none(filtered),
-                        "valid": ok,
-                        "reason": reason.value if reason is not Reason.OK or ok else "not_finite",
-                    },
+            if full:
+                append(
+                    (
+                        slot.sensor_topic,
+                        wall_t,
+                        {
+                            "t_ns": t_ns,
+                            "tick": index,
+                            "role": slot.name,
+                            "unit": unit,
+                            "value": value if value - value == 0.0 else None,
+                            "filtered": filtered if filtered_finite else None,
+                            "valid": ok,
+                            "reason": reason._value_ if reason is not _OK or ok else "not_finite",
+                        },
+                    )
                 )
-            )
-        frame = self._frame(t_ns, dt_s, values, valid)
-        result = self.estimators.step(frame)
-        records.extend(self._estimate_records(index, t_ns, wall_t, result))
+        result = self.estimators.step(self._frame(t_ns, dt_s, values, valid))
+        self._estimate_records(index, t_ns, wall_t, result, records)
         truth = snapshot.truth
         if truth is not None and self.has_truth:
-            records.append(
-                (
-                    "/truth/pose",
-                    wall_t,
-                    m.pose_in_frame(wall_t, NAV_FRAME, truth.x_m, truth.y_m, truth.theta_rad),
+            tx, ty = truth.x_m, truth.y_m
+            if full:
+                append(
+                    (
+                        "/truth/pose",
+                        wall_t,
+                        m.pose_in_frame(wall_t, NAV_FRAME, tx, ty, truth.theta_rad),
+                    )
                 )
-            )
+            stats = self.stats
             if self._prev_truth is not None:
-                self.stats.truth_distance_m += math.hypot(
-                    truth.x_m - self._prev_truth[0], truth.y_m - self._prev_truth[1]
+                stats.truth_distance_m += math.hypot(
+                    tx - self._prev_truth[0], ty - self._prev_truth[1]
                 )
-            self._prev_truth = (truth.x_m, truth.y_m)
-            self.stats.last_truth = (truth.x_m, truth.y_m, truth.theta_rad)
-        return records
+            self._prev_truth = (tx, ty)
+            stats.last_truth = (tx, ty, truth.theta_rad)
+
+    def _episode(
+        self, slot: _RoleSlot, sample: Sample, reason: Reason, ok: bool, detail: str, t_ns: int
+    ) -> Record:
+        """A channel's reason changed: the ``/diagnostics`` record of the episode."""
+        previous = slot.reason
+        slot.reason = reason
+        if not ok and previous is _OK:
+            self.stats.sensor_faults += 1
+        if ok:
+            text = f"{slot.name} ({sample.channel}) recovered"
+            level = m.LOG_INFO
+        else:
+            text = f"{slot.name} ({sample.channel}) invalid: {reason.value}"
+            text += f": {detail}" if detail else ""
+            level = m.LOG_WARNING
+        return self.diagnostic(t_ns, level, text, "posd.sensor")
 
     def _held_speed_distance(
         self, role: Role, sample: Sample, ok: bool, t_ns: int, dt_s: float
@@ -480,148 +549,212 @@ class Pipeline:
             return sample.value * dt_s
         return (previous[0] * (sample.t_ns - begin) + sample.value * (t_ns - sample.t_ns)) / 1e9
 
-    def _wheel_increment(self, role: Role, values: dict[Role, float], dt_s: float) -> float:
-        channel = self.channels.get(role)
-        value = values.get(role, math.nan)
-        if channel is not None and channel.kind is ChannelKind.CODE:
-            # a speed (m/s): its held integral over the tick (_held_speed_distance)
-            distance = self._speed_distance.get(role, math.nan)
-            return distance if math.isfinite(value) else math.nan
-        return value
-
     def _frame(
         self, t_ns: int, dt_s: float, values: dict[Role, float], valid: dict[Role, bool]
     ) -> SensorFrame:
-        d_left = self._wheel_increment(Role.LEFT_WHEEL, values, dt_s)
-        d_right = self._wheel_increment(Role.RIGHT_WHEEL, values, dt_s)
+        # wheel increments: a counter's travel difference, or a bus speed's held
+        # integral over the tick (_held_speed_distance) when the speed is finite
+        d_left = values.get(_LEFT, _NAN)
+        if self._left_is_speed:
+            d_left = self._speed_distance.get(_LEFT, _NAN) if d_left - d_left == 0.0 else _NAN
+        d_right = values.get(_RIGHT, _NAN)
+        if self._right_is_speed:
+            d_right = self._speed_distance.get(_RIGHT, _NAN) if d_right - d_right == 0.0 else _NAN
         wheels_valid = (
-            valid.get(Role.LEFT_WHEEL, False)
-            and valid.get(Role.RIGHT_WHEEL, False)
-            and math.isfinite(d_left)
-            and math.isfinite(d_right)
+            valid.get(_LEFT, False)
+            and valid.get(_RIGHT, False)
+            and d_left - d_left == 0.0
+            and d_right - d_right == 0.0
         )
-        gyro_valid = valid.get(Role.YAW_RATE, False)
-        accel_valid = valid.get(Role.ACCEL_X, False) and valid.get(Role.ACCEL_Y, False)
+        gyro_valid = valid.get(_YAW, False)
+        accel_valid = valid.get(_ACCEL_X, False) and valid.get(_ACCEL_Y, False)
+        # a channel that is not valid this tick holds its last filtered value
         last = self._filtered
-
-        def held(role: Role, ok: bool) -> float:
-            value = values.get(role, math.nan)
-            if ok and math.isfinite(value):
-                return value
-            return last.get(role, 0.0)
-
-        return SensorFrame(
+        yaw = values.get(_YAW, _NAN)
+        if not (gyro_valid and yaw - yaw == 0.0):
+            yaw = last.get(_YAW, 0.0)
+        ax = values.get(_ACCEL_X, _NAN)
+        if not (accel_valid and ax - ax == 0.0):
+            ax = last.get(_ACCEL_X, 0.0)
+        ay = values.get(_ACCEL_Y, _NAN)
+        if not (accel_valid and ay - ay == 0.0):
+            ay = last.get(_ACCEL_Y, 0.0)
+        if _FRAME_POSITIONAL:  # half the cost of keywords (a frozen dataclass)
+            return SensorFrame(
+                t_ns,
+                dt_s,
+                d_left if wheels_valid else 0.0,
+                d_right if wheels_valid else 0.0,
+                yaw,
+                ax,
+                ay,
+                wheels_valid,
+                gyro_valid,
+                accel_valid,
+            )
+        return SensorFrame(  # pragma: no cover - SensorFrame's fields were reordered
             t_ns=t_ns,
             dt_s=dt_s,
             d_left_m=d_left if wheels_valid else 0.0,
             d_right_m=d_right if wheels_valid else 0.0,
-            yaw_rate_rps=held(Role.YAW_RATE, gyro_valid),
-            accel_x_mps2=held(Role.ACCEL_X, accel_valid),
-            accel_y_mps2=held(Role.ACCEL_Y, accel_valid),
+            yaw_rate_rps=yaw,
+            accel_x_mps2=ax,
+            accel_y_mps2=ay,
             wheels_valid=wheels_valid,
             gyro_valid=gyro_valid,
             accel_valid=accel_valid,
         )
 
     def _estimate_records(
-        self, index: int, t_ns: int, wall_t: int, result: StepResult
-    ) -> list[Record]:
-        records: list[Record] = []
+        self, index: int, t_ns: int, wall_t: int, result: StepResult, records: list[Record]
+    ) -> None:
+        append = records.append
+        full = self._all_records
         stats = self.stats
-        for name, pose in result.baselines.items():
-            records.append(
-                (
-                    self._baseline_topics[name],
-                    wall_t,
-                    m.pose_in_frame(wall_t, NAV_FRAME, pose.x_m, pose.y_m, pose.theta_rad),
+        if full:
+            sec, nsec = divmod(wall_t, 1_000_000_000)
+            topics = self._baseline_topics
+            for name, bpose in result.baselines.items():
+                append(
+                    (
+                        topics[name],
+                        wall_t,
+                        _pose(sec, nsec, NAV_FRAME, bpose.x_m, bpose.y_m, bpose.theta_rad),
+                    )
                 )
-            )
         out = result.output
         if out is None:
             stats.fusion_errors += 1
-            records.append(
+            append(
                 self.diagnostic(
                     t_ns, m.LOG_ERROR, f"fusion step failed: {result.error}", "posd.fusion"
                 )
             )
-            return records
+            return
         stats.fused += 1
         if self._first_fused_tick is None:
             self._first_fused_tick = index
         pose = out.pose
-        if self._prev_pose is not None:
-            step = math.hypot(pose.x_m - self._prev_pose.x_m, pose.y_m - self._prev_pose.y_m)
-            if math.isfinite(step):
+        x, y, theta = pose.x_m, pose.y_m, pose.theta_rad
+        prev = self._prev_pose
+        if prev is not None:
+            step = math.hypot(x - prev.x_m, y - prev.y_m)
+            if step - step == 0.0:
                 stats.distance_m += step
         self._prev_pose = pose
         stats.last_pose = pose
-        stats.last_speed_mps = out.speed_mps
-        errors = {
-            n: m.finite_or_none(v)
-            for n, v in zip(out.error_names, out.error_estimates, strict=False)
-        }
-        stats.sensor_errors = {k: v for k, v in errors.items() if v is not None}
-        records.append(
-            (
-                "/estimate/pose",
-                wall_t,
-                m.pose_in_frame(wall_t, NAV_FRAME, pose.x_m, pose.y_m, pose.theta_rad),
+        speed = out.speed_mps
+        stats.last_speed_mps = speed
+        errors = dict(zip(out.error_names, out.error_estimates, strict=False))
+        if _all_finite_floats(errors.values()):
+            stats.sensor_errors = errors.copy()
+        else:
+            checked = {n: m.finite_or_none(v) for n, v in errors.items()}
+            stats.sensor_errors = {k: v for k, v in checked.items() if v is not None}
+            errors = {k: (v if v is not None else 0.0) for k, v in checked.items()}
+        # the pose as finite Python floats (non-finite: 0.0, as _finite), shared by
+        # /estimate/pose, /tf and /estimate/state
+        if not (type(x) is float and x - x == 0.0):
+            x = _finite(x)
+        if not (type(y) is float and y - y == 0.0):
+            y = _finite(y)
+        if not (type(theta) is float and theta - theta == 0.0):
+            theta = _finite(theta)
+        if full:
+            half = 0.5 * theta
+            qz, qw = _sin(half), _cos(half)
+            append(
+                (
+                    "/estimate/pose",
+                    wall_t,
+                    {
+                        "timestamp": {"sec": sec, "nsec": nsec},
+                        "frame_id": NAV_FRAME,
+                        "pose": {
+                            "position": {"x": x, "y": y, "z": 0.0},
+                            "orientation": {"x": 0.0, "y": 0.0, "z": qz, "w": qw},
+                        },
+                    },
+                )
             )
-        )
-        records.append(
-            (
-                "/tf",
-                wall_t,
-                m.frame_transform(
-                    wall_t, NAV_FRAME, BODY_FRAME, pose.x_m, pose.y_m, pose.theta_rad
-                ),
+            append(
+                (
+                    "/tf",
+                    wall_t,
+                    {
+                        "timestamp": {"sec": sec, "nsec": nsec},
+                        "parent_frame_id": NAV_FRAME,
+                        "child_frame_id": BODY_FRAME,
+                        "translation": {"x": x, "y": y, "z": 0.0},
+                        "rotation": {"x": 0.0, "y": 0.0, "z": qz, "w": qw},
+                    },
+                )
             )
-        )
-        records.append(
+        # lists of Python floats: finite unless the sum is not (or overflowed)
+        pose_covariance, diagonal = self.estimators.covariance_lists(out)
+        if not _isfinite(sum(pose_covariance)):
+            pose_covariance = [_finite(v) for v in pose_covariance]
+        covariance = dict(zip(out.state_names, diagonal, strict=False))
+        if not _isfinite(sum(diagonal)):
+            covariance = {n: _finite(v) for n, v in covariance.items()}
+        yaw_rate = out.yaw_rate_rps
+        append(
             (
                 "/estimate/state",
                 wall_t,
                 {
                     "t_ns": t_ns,
                     "tick": index,
-                    "x_m": _finite(pose.x_m),
-                    "y_m": _finite(pose.y_m),
-                    "theta_rad": _finite(pose.theta_rad),
-                    "speed_mps": _finite(out.speed_mps),
-                    "yaw_rate_rps": _finite(out.yaw_rate_rps),
-                    "sensor_errors": {k: (v if v is not None else 0.0) for k, v in errors.items()},
-                    "covariance_diagonal": {
-                        n: _finite(v)
-                        for n, v in zip(out.state_names, out.covariance_diagonal, strict=False)
-                    },
+                    "x_m": x,
+                    "y_m": y,
+                    "theta_rad": theta,
+                    "speed_mps": (
+                        speed if type(speed) is float and speed - speed == 0.0 else _finite(speed)
+                    ),
+                    "yaw_rate_rps": (
+                        yaw_rate
+                        if type(yaw_rate) is float and yaw_rate - yaw_rate == 0.0
+                        else _finite(yaw_rate)
+                    ),
+                    "sensor_errors": errors,
+                    "covariance_diagonal": covariance,
                     "distance_m": stats.distance_m,
-                    "pose_covariance": [_finite(v) for v in out.pose_covariance],
+                    "pose_covariance": pose_covariance,
                     "at_rest": bool(out.at_rest),
                 },
             )
         )
         for status in out.statuses:
             source = status.source
-            self.status_sources.add(source)
-            records.append(
-                (
-                    f"/fusion/status/{source}",
-                    status.t_ns + self.wall_offset_ns,
-                    {
-                        "t_ns": status.t_ns,
-                        "tick": index,
-                        "source": source,
-                        "observation": m.finite_list(status.observation),
-                        "innovation": m.finite_list(status.innovation),
-                        "innovation_variance": m.finite_list(status.innovation_variance),
-                        "nis": m.finite_or_none(status.nis),
-                        "test_ratio": m.finite_or_none(status.test_ratio),
-                        "rejected": bool(status.rejected),
-                        "fused": bool(status.fused),
-                    },
+            topic = self._status_topics.get(source)
+            if topic is None:
+                self.status_sources.add(source)
+                topic = self._status_topics[source] = self.status_topic(source)
+            if full:
+                append(
+                    (
+                        topic,
+                        status.t_ns + self.wall_offset_ns,
+                        {
+                            "t_ns": status.t_ns,
+                            "tick": index,
+                            "source": source,
+                            "observation": _finite_list(status.observation),
+                            "innovation": _finite_list(status.innovation),
+                            "innovation_variance": _finite_list(status.innovation_variance),
+                            "nis": m.finite_or_none(status.nis),
+                            "test_ratio": m.finite_or_none(status.test_ratio),
+                            "rejected": bool(status.rejected),
+                            "fused": bool(status.fused),
+                        },
+                    )
                 )
-            )
-        for event in out.events:
+        if out.events:
+            self._event_records(out.events, t_ns, append)
+
+    def _event_records(self, events: Iterable[Any], t_ns: int, append: Any) -> None:
+        stats = self.stats
+        for event in events:
             key = (event.cause, event.source, event.start_ns)
             known = self._open_events.get(key)
             if known is None:
@@ -629,7 +762,7 @@ class Pipeline:
                 if event.cause not in NON_FAULT_EVENTS:
                     stats.fault_events += 1
                 self._open_events[key] = event
-                records.append(
+                append(
                     self.diagnostic(
                         t_ns,
                         m.LOG_INFO if event.cause in NON_FAULT_EVENTS else m.LOG_WARNING,
@@ -640,7 +773,7 @@ class Pipeline:
                 )
             if event.end_ns is not None and key in self._open_events:
                 del self._open_events[key]
-                records.append(
+                append(
                     self.diagnostic(
                         t_ns,
                         m.LOG_INFO,
@@ -649,7 +782,81 @@ class Pipeline:
                         "posd.fusion",
                     )
                 )
-        return records
+
+
+class _RoleSlot:
+    """One role's constants (names, topics, unit, prefilter) and per-channel state."""
+
+    __slots__ = (
+        "name",
+        "prefilter",
+        "raw_topic",
+        "reason",
+        "sensor_topic",
+        "travel",
+        "unit",
+        "wheel",
+    )
+
+    def __init__(
+        self, role: Role, raw_topic: str | None, prefilter: ButterworthPrefilter | None
+    ) -> None:
+        self.name: str = role.value
+        self.raw_topic = raw_topic
+        self.sensor_topic = f"/sensor/{role.value}"
+        self.unit = _UNITS.get(role, "")
+        self.wheel = role in (Role.LEFT_WHEEL, Role.RIGHT_WHEEL)
+        self.prefilter = prefilter
+        self.reason: Reason = Reason.OK
+        """the channel's reason at the last tick (a change is a fault episode)"""
+        self.travel: float | None = None
+        """counters: the last valid cumulative travel, m"""
+
+
+_NAN = math.nan
+_OK = Reason.OK
+_STALE = Reason.STALE
+_COUNTER = ChannelKind.COUNTER
+_LEFT, _RIGHT, _YAW = Role.LEFT_WHEEL, Role.RIGHT_WHEEL, Role.YAW_RATE
+_ACCEL_X, _ACCEL_Y = Role.ACCEL_X, Role.ACCEL_Y
+_FLOAT_ONLY = {float}
+_FRAME_POSITIONAL = tuple(f.name for f in dataclass_fields(SensorFrame)) == (
+    "t_ns",
+    "dt_s",
+    "d_left_m",
+    "d_right_m",
+    "yaw_rate_rps",
+    "accel_x_mps2",
+    "accel_y_mps2",
+    "wheels_valid",
+    "gyro_valid",
+    "accel_valid",
+)
+
+
+def _as_float(value: Any) -> float:
+    """A sample's value as a Python float (NaN for None)."""
+    return math.nan if value is None else float(value)
+
+
+def _all_finite_floats(values: Iterable[Any]) -> bool:
+    """Every value an exact, finite float (a sum that overflows says no: the caller's
+    careful path then gives the same result)."""
+    values = tuple(values)
+    return set(map(type, values)) <= _FLOAT_ONLY and math.isfinite(sum(values))
+
+
+def _finite_list(values: Iterable[Any]) -> list[float | None]:
+    """:func:`daq.messages.finite_list`, one C call when every value is finite."""
+    floats = list(map(float, values))
+    if _isfinite(sum(floats)):
+        return floats  # type: ignore[return-value]
+    return [v if v - v == 0.0 else None for v in floats]
+
+
+_isfinite = math.isfinite
+_pose = m.stamped_pose_in_frame
+_sin, _cos = math.sin, math.cos
 
 
 def _finite(value: float) -> float:

@@ -23,9 +23,22 @@ class ButterworthPrefilter:
 
     order: filter order (the paper: 2 for the gyro, 4 for the accelerometer).
     cutoff_hz: -3 dB frequency; must lie below the Nyquist rate ``sample_rate_hz / 2``.
+
+    :meth:`step` runs on Python floats (the coefficients and the state are tuples and a
+    list of floats: indexing numpy arrays element by element costs more than the
+    arithmetic), in direct form II transposed, the operation order of scipy's
+    ``sosfilt``, so :meth:`step` and :meth:`filter_block` agree bit for bit.
     """
 
-    __slots__ = ("_sos", "_zi", "_zi_unit", "cutoff_hz", "order", "sample_rate_hz")
+    __slots__ = (
+        "_coefficients",
+        "_sos",
+        "_state",
+        "_zi_unit",
+        "cutoff_hz",
+        "order",
+        "sample_rate_hz",
+    )
 
     def __init__(self, order: int, cutoff_hz: float, sample_rate_hz: float) -> None:
         if order < 1:
@@ -41,35 +54,49 @@ class ButterworthPrefilter:
         self._sos: NDArray[np.float64] = signal.butter(
             order, cutoff_hz, btype="low", fs=sample_rate_hz, output="sos"
         )
-        self._zi_unit: NDArray[np.float64] = signal.sosfilt_zi(self._sos)
-        self._zi: NDArray[np.float64] | None = None
+        # per section (b0, b1, b2, a1, a2); a0 is 1 in scipy's sos output
+        self._coefficients: tuple[tuple[float, float, float, float, float], ...] = tuple(
+            (float(b0), float(b1), float(b2), float(a1), float(a2))
+            for b0, b1, b2, _a0, a1, a2 in self._sos.tolist()
+        )
+        self._zi_unit: tuple[float, ...] = tuple(signal.sosfilt_zi(self._sos).ravel().tolist())
+        """the steady-state section states for a unit input, flat (z0, z1) per section"""
+        self._state: list[float] | None = None
+        """(z0, z1) per section, flat; None until the first sample primes it"""
+
+    @property
+    def sections(self) -> int:
+        return len(self._coefficients)
 
     def reset(self) -> None:
         """Forget the state; the next sample primes it again."""
-        self._zi = None
+        self._state = None
 
     def step(self, value: float) -> float:
         """Filter one sample and return the filtered value (same units)."""
-        if self._zi is None:
-            self._zi = self._zi_unit * value
-        # Direct-form II transposed per section, written out: scipy's sosfilt on one sample
-        # costs ~10x more in call overhead than these few multiply-adds.
+        z = self._state
+        if z is None:
+            z = self._state = [u * value for u in self._zi_unit]
         x = value
-        zi = self._zi
-        for s in range(self._sos.shape[0]):
-            b0, b1, b2, _a0, a1, a2 = self._sos[s]
-            y = b0 * x + zi[s, 0]
-            zi[s, 0] = b1 * x - a1 * y + zi[s, 1]
-            zi[s, 1] = b2 * x - a2 * y
+        i = 0
+        for b0, b1, b2, a1, a2 in self._coefficients:
+            y = b0 * x + z[i]
+            z[i] = b1 * x - a1 * y + z[i + 1]
+            z[i + 1] = b2 * x - a2 * y
             x = y
+            i += 2
         return float(x)
 
     def filter_block(self, values: NDArray[np.float64]) -> NDArray[np.float64]:
         """Filter a block of samples; the state carries over, and the result equals
-        calling :meth:`step` on each sample in turn (to rounding)."""
+        calling :meth:`step` on each sample in turn (bit for bit: same operations in the
+        same order)."""
         if values.size == 0:
             return values.astype(np.float64)
-        if self._zi is None:
-            self._zi = self._zi_unit * float(values[0])
-        out, self._zi = signal.sosfilt(self._sos, values, zi=self._zi)
+        if self._state is None:
+            first = float(values[0])
+            self._state = [u * first for u in self._zi_unit]
+        zi = np.array(self._state, dtype=np.float64).reshape(-1, 2)
+        out, zf = signal.sosfilt(self._sos, values, zi=zi)
+        self._state = np.asarray(zf, dtype=np.float64).ravel().tolist()
         return np.asarray(out, dtype=np.float64)

@@ -1,0 +1,199 @@
+"""The per-tick fast paths of daq: the prefilter on Python floats, the pipeline's
+``records="state"`` mode, the estimators' covariance lists and the MCAP chunk appender
+give exactly what the straightforward code gives."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+from scipy import signal
+
+import daq.mcap_writer as mw
+from daq import messages as m
+from daq.pipeline import RECORDS_STATE, TickTiming, encoder_for_topic
+from daq.prefilters import ButterworthPrefilter
+from hal.types import Reason, Role
+from tests.mcap_helpers import read_tolerant, validate_all
+
+
+class _NumpyPrefilter:
+    """The prefilter as it was (numpy state indexed per element): the reference."""
+
+    def __init__(self, order: int, cutoff_hz: float, rate_hz: float) -> None:
+        self.sos = signal.butter(order, cutoff_hz, btype="low", fs=rate_hz, output="sos")
+        self.zi_unit = signal.sosfilt_zi(self.sos)
+        self.zi: Any = None
+
+    def step(self, value: float) -> float:
+        if self.zi is None:
+            self.zi = self.zi_unit * value
+        x = value
+        zi = self.zi
+        for s in range(self.sos.shape[0]):
+            b0, b1, b2, _a0, a1, a2 = self.sos[s]
+            y = b0 * x + zi[s, 0]
+            zi[s, 0] = b1 * x - a1 * y + zi[s, 1]
+            zi[s, 1] = b2 * x - a2 * y
+            x = y
+        return float(x)
+
+
+@pytest.mark.parametrize("order", [1, 2, 3, 4, 6])
+def test_prefilter_step_is_bit_identical_to_the_numpy_version_and_to_filter_block(
+    order: int,
+) -> None:
+    rng = np.random.default_rng(order)
+    x = 2.5 + rng.normal(size=3000) * np.concatenate([np.full(1500, 0.01), np.full(1500, 3.0)])
+    ref = _NumpyPrefilter(order, 30.0, 100.0)
+    fast = ButterworthPrefilter(order, 30.0, 100.0)
+    block = ButterworthPrefilter(order, 30.0, 100.0)
+    expected = np.array([ref.step(float(v)) for v in x])
+    got = np.array([fast.step(float(v)) for v in x])
+    assert got.tobytes() == expected.tobytes()
+    # blocks and steps interleaved: the state carries over both ways, bit for bit
+    parts = [
+        block.filter_block(x[:700]),
+        np.array([block.step(float(v)) for v in x[700:1100]]),
+        block.filter_block(x[1100:1101]),
+        block.filter_block(x[1101:1101]),
+        block.filter_block(x[1101:]),
+    ]
+    assert np.concatenate(parts).tobytes() == expected.tobytes()
+    assert fast.sections == (order + 1) // 2
+
+
+def test_prefilter_primes_at_steady_state_and_resets() -> None:
+    pf = ButterworthPrefilter(4, 30.0, 100.0)
+    assert pf.step(2.5) == pytest.approx(2.5, abs=1e-12)  # no ringing from a DC offset
+    for _ in range(20):
+        assert pf.step(2.5) == pytest.approx(2.5, abs=1e-12)
+    pf.reset()
+    assert pf.step(-1.0) == pytest.approx(-1.0, abs=1e-12)
+
+
+def _faulty_run(seconds: float) -> tuple[Any, Any, list[tuple[Any, Any]]]:
+    """The virtual robot with stale, invalid, non-finite samples and missed slots mixed in."""
+    from bench.pipeline_cost import _inputs
+
+    cfg, params, ticks = _inputs(seconds)
+    out = []
+    for k, (tick, snap) in enumerate(ticks):
+        s = dict(snap.samples)
+        if 50 <= k < 60:
+            s[Role.YAW_RATE] = replace(s[Role.YAW_RATE], t_ns=snap.t_ns - 80_000_000)
+        if 100 <= k < 104:
+            s[Role.LEFT_WHEEL] = replace(
+                s[Role.LEFT_WHEEL], valid=False, reason=Reason.DEVICE_ERROR, value=math.nan
+            )
+        if k == 150:
+            s[Role.ACCEL_Y] = replace(s[Role.ACCEL_Y], value=math.inf)
+        if k == 160:
+            tick = replace(tick, missed_slots=(k - 1,), stall_ns=12_000_000)
+        out.append((tick, None if k == 170 else replace(snap, samples=s)))
+    return cfg, params, out
+
+
+def test_state_records_mode_gives_the_same_estimates_stats_and_diagnostics() -> None:
+    from bench.pipeline_cost import _pipeline
+
+    cfg, params, ticks = _faulty_run(4.0)
+    first = ticks[0][1]
+    full = _pipeline(cfg, params, first)
+    lean = _pipeline(cfg, params, first, records=RECORDS_STATE)
+    full.stale_after_ns = lean.stale_after_ns = 50_000_000
+    kept = ("/estimate/state", "/diagnostics")
+    for tick, snapshot in ticks:
+        a = full.process(tick, snapshot, TickTiming(late_total=1))
+        b = lean.process(tick, snapshot, TickTiming(late_total=1))
+        assert [(t, lt, m.generic_encode(msg)) for t, lt, msg in a if t in kept] == [
+            (t, lt, m.generic_encode(msg)) for t, lt, msg in b
+        ]
+    assert full.stats == lean.stats
+    assert full.stats.sensor_faults >= 2 and full.stats.diagnostics > 0
+    assert set(lean.topics()) == set(kept)
+    assert set(full.topics()) > set(kept)
+
+
+def test_records_mode_is_checked() -> None:
+    from bench.pipeline_cost import _inputs, _pipeline
+
+    cfg, params, ticks = _inputs(0.05)
+    with pytest.raises(ValueError, match="records must be"):
+        _pipeline(cfg, params, ticks[0][1], records="some")
+
+
+def test_covariance_lists_equal_the_fusion_outputs_properties() -> None:
+    from bench.pipeline_cost import _inputs, _pipeline
+
+    cfg, params, ticks = _inputs(3.0)
+    checked = 0
+    fresh = _pipeline(cfg, params, ticks[0][1])
+    outputs: list[Any] = []
+    step = fresh.estimators.step
+
+    def recording(frame: Any) -> Any:
+        result = step(frame)
+        outputs.append(result.output)
+        return result
+
+    fresh.estimators.step = recording  # type: ignore[method-assign]
+    for tick, snapshot in ticks:
+        fresh.process(tick, snapshot)
+    for out in outputs:
+        pose_cov, diagonal = fresh.estimators.covariance_lists(out)
+        assert [v.hex() for v in pose_cov] == [float(v).hex() for v in out.pose_covariance]
+        assert [v.hex() for v in diagonal] == [float(v).hex() for v in out.covariance_diagonal]
+        checked += 1
+    assert fresh.estimators._covariance_takes  # the fast path was taken
+    assert checked == len(ticks)
+
+
+def _write(tmp: Path, batches: list[list[Any]], *, fast: bool, chunk_size: int) -> list[bytes]:
+    clock = iter(range(10**18, 10**19, 1000))
+    original = mw.chunk_appender
+    if not fast:
+        mw.chunk_appender = lambda writer, size: writer.add_message  # type: ignore[assignment]
+    try:
+        w = mw.McapLogWriter(
+            tmp,
+            encoder_for_topic=encoder_for_topic,
+            publish_clock=lambda: next(clock),
+            chunk_size=chunk_size,
+        )
+        for k, batch in enumerate(batches):
+            w.write_many(batch)
+            if k % 37 == 0:
+                w.flush()
+        w.close()
+    finally:
+        mw.chunk_appender = original
+    return [p.read_bytes() for p in w.files]
+
+
+@pytest.mark.parametrize("chunk_size", [1 << 20, 2000, 50])
+def test_chunk_appender_writes_the_bytes_mcap_writes(tmp_path: Path, chunk_size: int) -> None:
+    from bench.pipeline_cost import _inputs, _pipeline
+
+    cfg, params, ticks = _inputs(1.5)
+    pipeline = _pipeline(cfg, params, ticks[0][1])
+    batches = [pipeline.process(t, s) for t, s in ticks]
+    fast = _write(tmp_path / "fast", batches, fast=True, chunk_size=chunk_size)
+    plain = _write(tmp_path / "plain", batches, fast=False, chunk_size=chunk_size)
+    assert len(fast) == 1 and fast == plain
+    back = read_tolerant(next((tmp_path / "fast").glob("*.mcap")))
+    assert back.complete
+    assert len(back.messages) == sum(len(b) for b in batches)
+    assert validate_all(back) == len(back.messages)
+    # this mcap version gets the fast path (not the fallback to Writer.add_message)
+    from mcap.writer import Writer
+
+    with (tmp_path / "probe.mcap").open("wb") as fh:
+        writer = Writer(fh, chunk_size=1 << 20)
+        writer.start()
+        assert isinstance(mw.chunk_appender(writer, 1 << 20), mw._ChunkAppender)
+        writer.finish()  # type: ignore[no-untyped-call]
