@@ -10,6 +10,7 @@ import dataclasses
 import json
 import math
 import multiprocessing
+import re
 import shutil
 from pathlib import Path
 
@@ -26,6 +27,7 @@ from services.audit.export import EXTRA_COLUMN, _CsvTopic
 from services.audit.inspect import inspect_log, sigma_key
 from services.audit.mcap_read import McapLog, ReadReport, decode
 from services.audit.replay import (
+    ReplayResult,
     _tick_of,
     recorded_snapshots,
     replay_log,
@@ -422,3 +424,47 @@ def test_a_record_running_past_its_chunk_is_reported(tmp_path: Path) -> None:
     out = log._scan_chunk(good + b"\x05\x00", {1: "/a", 2: "/b"}, lambda ch: None, report3)
     assert out == [("/a", 11, 12, b"{}"), ("/b", 11, 12, b"[]")]
     assert report3.messages == 2 and report3.error == ""
+
+
+def _without_timing(res: ReplayResult) -> dict:  # type: ignore[type-arg]
+    doc = res.to_dict()
+    for key in ("wall_seconds", "speedup", "out"):
+        doc.pop(key)
+    return doc
+
+
+def test_replay_reads_and_compares_alike_in_both_ways(daemon_log: Path, tmp_path: Path) -> None:
+    root = Path(__file__).resolve().parents[1]
+    text = (root / "configs" / "virtual.toml").read_text()
+    softer, n = re.subn(r"(?m)^gyro_cutoff_hz\s*=.*$", "gyro_cutoff_hz = 3.0", text)
+    assert n == 1
+    other = tmp_path / "softer.toml"
+    other.write_text(softer)
+    cut = tmp_path / "cut.mcap"
+    data = daemon_log.read_bytes()
+    cut.write_bytes(data[: int(len(data) * 0.6)])
+    for log, config in (
+        (daemon_log, None),
+        (daemon_log, str(other)),
+        (cut, None),
+        (cut, str(other)),
+    ):
+        outs = [tmp_path / f"{log.stem}-{config is None}-{p}.mcap" for p in (0, 1)]
+        inline, child = (
+            replay_log(log, config_path=config, out=out, reader_process=p)
+            for out, p in zip(outs, (False, True), strict=True)
+        )
+        assert _without_timing(inline) == _without_timing(child)
+        assert inline.ticks > 0 and inline.identical is (config is None)
+        if config is not None:
+            assert inline.deviation.max_position_m > 0 and inline.deviation.end_point_m
+        written = [
+            [
+                (t, msg.log_time, msg.data)
+                for t, msg in read_tolerant(out).messages
+                if t != "/daq/timing"
+            ]
+            for out in outs
+        ]  # /daq/timing holds the measured processing times
+        assert written[0] == written[1] and len(written[0]) > 10 * inline.ticks
+    assert not multiprocessing.active_children()

@@ -27,7 +27,7 @@ import operator
 import os
 import sys
 import time
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Generator, Iterator, Sequence
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Any, TypeVar
@@ -169,7 +169,7 @@ def recorded_snapshots(
     extra_topics: tuple[str, ...] = (),
     *,
     progress: ProgressFn | None = None,
-) -> Iterator[tuple[Tick, Snapshot, list[tuple[str, int, bytes]]]]:
+) -> Generator[tuple[Tick, Snapshot, list[tuple[str, int, bytes]]], None, None]:
     """``(Tick, Snapshot, other)`` per recorded tick from the raw topics, as
     :func:`daq.pipeline.snapshots_from_mcap`; ``other`` holds the messages of
     ``extra_topics`` seen since the previous tick (``(topic, log_time, payload)``).
@@ -335,11 +335,12 @@ READER_BATCH_TICKS = 64
 
 
 def reader_process_available() -> bool:
-    """Whether :func:`replay_ticks` can read in a forked process here: POSIX ``fork``,
-    and (Python >= 3.12, which warns about forking a multi-threaded process) one thread."""
+    """Whether :func:`replay_ticks` reads in a forked process here: two CPUs or more
+    (on one, the second process only adds its own cost), POSIX ``fork``, and (Python >=
+    3.12, which warns about forking a multi-threaded process) one thread."""
     import multiprocessing
 
-    if "fork" not in multiprocessing.get_all_start_methods():
+    if (os.cpu_count() or 1) < 2 or "fork" not in multiprocessing.get_all_start_methods():
         return False
     return sys.version_info < (3, 12) or _os_threads() == 1
 
@@ -367,63 +368,166 @@ def replay_ticks(
     """:func:`recorded_snapshots`, read in a second process (``process``: True; None:
     when :func:`reader_process_available`): a forked child scans, decompresses and
     decodes the file and sends the ticks here pickled in batches, so this process only
-    unpickles them (a third of the cost of reading) and the two run on two cores. The
-    same ticks, the same errors (the child's exception is raised here, after the ticks
-    read before it) and the same :attr:`McapLog.report` afterwards as in process."""
-    if process is None:
-        process = reader_process_available()
-    if not process:
-        yield from recorded_snapshots(logs, extra_topics, progress=progress)
-        return
-    import multiprocessing
-    import pickle
-
-    ctx = multiprocessing.get_context("fork")
-    receiver, sender = ctx.Pipe(duplex=False)
-    child = ctx.Process(
-        target=_reader_main,
-        args=(sender, list(logs), extra_topics, progress is not None),
-        name="posd-replay-reader",
-        daemon=True,
-    )
-    child.start()
-    sender.close()
-    loads = pickle.loads
+    unpickles them (half the cost of reading) and the two run on two cores. The same
+    ticks, the same errors (the child's exception is raised here, after the ticks read
+    before it) and the same :attr:`McapLog.report` afterwards as in process."""
+    source = _tick_source(logs, extra_topics, progress, process, compare_topic=None)
     try:
+        yield from source.ticks()
+    finally:
+        source.close()
+
+
+class _InlineTicks:
+    """Ticks read here, and the replayed states compared here (no second process)."""
+
+    def __init__(
+        self,
+        logs: Sequence[McapLog],
+        extra_topics: tuple[str, ...],
+        progress: ProgressFn | None,
+        compare_topic: str | None,
+    ) -> None:
+        self._items = recorded_snapshots(logs, extra_topics, progress=progress)
+        self._topic = compare_topic
+        self._comparison = _StateComparison()
+        self._recorded: list[bytes] = []
+
+    def ticks(self) -> Iterator[tuple[Tick, Snapshot, list[tuple[str, int, bytes]]]]:
+        topic = self._topic
+        for tick, snapshot, other in self._items:
+            if topic is not None:
+                self._recorded = [p for t, _lt, p in other if t == topic]
+                other = [o for o in other if o[0] != topic]
+            yield tick, snapshot, other
+
+    def compare(self, replayed: list[dict[str, Any]]) -> None:
+        """The replayed states of the tick last yielded (usually one)."""
+        self._comparison.tick(self._recorded, replayed)
+        self._recorded = []
+
+    def finish(self) -> _ComparisonResult:
+        return self._comparison.result()
+
+    def close(self) -> None:
+        self._items.close()
+
+
+class _ProcessTicks:
+    """Ticks read by a forked child (see :func:`replay_ticks`), which also compares the
+    replayed states with the recorded ones: they are sent to it pickled (cheap, unlike
+    the JSON encoding the comparison needs), and a thread of the child compares them
+    while its main thread reads on. The child keeps the recorded states of each tick
+    and pairs them with that tick's replayed ones, in order, exactly as
+    :class:`_InlineTicks` does."""
+
+    def __init__(
+        self,
+        logs: Sequence[McapLog],
+        extra_topics: tuple[str, ...],
+        progress: ProgressFn | None,
+        compare_topic: str | None,
+    ) -> None:
+        import multiprocessing
+        import pickle
+
+        self._logs = list(logs)
+        self._progress = progress
+        self._dumps = pickle.dumps
+        self._loads = pickle.loads
+        self._pending: list[bytes] = []
+        ctx = multiprocessing.get_context("fork")
+        self._conn, child_conn = ctx.Pipe(duplex=True)
+        self._child = ctx.Process(
+            target=_reader_main,
+            args=(child_conn, self._logs, extra_topics, progress is not None, compare_topic),
+            name="posd-replay-reader",
+            daemon=True,
+        )
+        self._child.start()
+        child_conn.close()
+
+    def _receive(self) -> tuple[str, Any]:
+        try:
+            kind, body, done = self._loads(self._conn.recv_bytes())
+        except (EOFError, OSError):
+            self._child.join(5.0)
+            raise AuditError(
+                f"{self._logs[0].path}: the replay's reader process ended without a result "
+                f"(exit code {self._child.exitcode})"
+            ) from None
+        if done is not None and self._progress is not None:
+            self._progress(*done)
+        if kind == "error":
+            raise body
+        return kind, body
+
+    def ticks(self) -> Iterator[tuple[Tick, Snapshot, list[tuple[str, int, bytes]]]]:
         while True:
-            try:
-                kind, body, done = loads(receiver.recv_bytes())
-            except EOFError:
-                child.join(5.0)
-                raise AuditError(
-                    f"{logs[0].path}: the replay's reader process ended without a result "
-                    f"(exit code {child.exitcode})"
-                ) from None
-            if done is not None and progress is not None:
-                progress(*done)
+            kind, body = self._receive()
             if kind == "ticks":
                 yield from body
             elif kind == "end":
-                for one, report in zip(logs, body, strict=True):
+                for one, report in zip(self._logs, body, strict=True):
                     one.report = report
                 return
-            else:
-                raise body
-    finally:
-        receiver.close()
-        if child.is_alive():
-            child.terminate()  # the consumer stopped early: the child may block on send
-        child.join(5.0)
+
+    def compare(self, replayed: list[dict[str, Any]]) -> None:
+        # pickled now: the pipeline's messages are not kept past their tick
+        self._pending.append(self._dumps(replayed, -1))
+        if len(self._pending) >= READER_BATCH_TICKS:
+            self._send_pending()
+
+    def _send_pending(self) -> None:
+        self._conn.send_bytes(self._dumps(("states", self._pending), -1))
+        self._pending = []
+
+    def finish(self) -> _ComparisonResult:
+        self._send_pending()
+        self._conn.send_bytes(self._dumps(("done", None), -1))
+        kind, body = self._receive()
+        if kind != "compared":  # pragma: no cover - the protocol has no other answer
+            raise AuditError(f"the replay's reader process answered {kind!r}")
+        result: _ComparisonResult = body
+        return result
+
+    def close(self) -> None:
+        self._conn.close()
+        self._child.join(5.0)
+        if self._child.is_alive():  # stopped early: the child may block on a send
+            self._child.terminate()
+            self._child.join(5.0)
+
+
+def _tick_source(
+    logs: Sequence[McapLog],
+    extra_topics: tuple[str, ...],
+    progress: ProgressFn | None,
+    process: bool | None,
+    compare_topic: str | None,
+) -> _InlineTicks | _ProcessTicks:
+    if process is None:
+        process = reader_process_available()
+    cls = _ProcessTicks if process else _InlineTicks
+    return cls(logs, extra_topics, progress, compare_topic)
 
 
 def _reader_main(
-    conn: Any, logs: list[McapLog], extra_topics: tuple[str, ...], with_progress: bool
+    conn: Any,
+    logs: list[McapLog],
+    extra_topics: tuple[str, ...],
+    with_progress: bool,
+    compare_topic: str | None,
 ) -> None:
-    """The reader process: :func:`recorded_snapshots` into ``conn``, in batches of
-    :data:`READER_BATCH_TICKS` ``("ticks", [...], progress)``, then ``("end", reports,
-    progress)`` or ``("error", exception, progress)``."""
+    """The reader process: :func:`recorded_snapshots` into ``conn`` in batches of
+    :data:`READER_BATCH_TICKS`, ``("ticks", [...], progress)``, then ``("end", reports,
+    progress)`` or ``("error", exception, progress)``; meanwhile a thread compares the
+    replayed states the parent sends (``("states", [pickled list per tick])``, then
+    ``("done", None)``) and the answer is ``("compared", result, None)``."""
+    import collections
     import io
     import pickle
+    import threading
 
     last: list[tuple[int, int] | None] = [None]
 
@@ -433,39 +537,129 @@ def _reader_main(
     buffer = io.BytesIO()
     pickler = pickle.Pickler(buffer, protocol=pickle.HIGHEST_PROTOCOL)
     pickler.dispatch_table = _READER_PICKLING
+    send_lock = threading.Lock()
 
     def send(message: tuple[str, Any, Any]) -> None:
-        buffer.seek(0)
-        buffer.truncate()
-        pickler.clear_memo()
-        pickler.dump(message)
-        conn.send_bytes(buffer.getbuffer())
+        with send_lock:
+            buffer.seek(0)
+            buffer.truncate()
+            pickler.clear_memo()
+            try:
+                pickler.dump(message)
+            except Exception as exc:  # an exception that does not pickle: its text
+                if message[0] != "error":
+                    raise
+                buffer.seek(0)
+                buffer.truncate()
+                pickler.dump(("error", AuditError(f"{type(exc).__name__}: {exc}"), None))
+            conn.send_bytes(buffer.getbuffer())
 
+    recorded: collections.deque[list[bytes]] = collections.deque()
+    compared: list[_ComparisonResult] = []
+
+    def compare() -> None:
+        comparison = _StateComparison()
+        loads = pickle.loads
+        try:
+            while True:
+                kind, body = loads(conn.recv_bytes())
+                if kind == "done":
+                    compared.append(comparison.result())
+                    return
+                for blob in body:
+                    comparison.tick(recorded.popleft(), loads(blob))
+        except (EOFError, OSError):
+            return  # the parent went away
+        except Exception as exc:  # a bug: said to the parent, which stops
+            send(("error", exc, None))
+
+    comparer = threading.Thread(target=compare, name="compare", daemon=True)
+    comparer.start()
     batch: list[tuple[Tick, Snapshot, list[tuple[str, int, bytes]]]] = []
     try:
         try:
-            for item in recorded_snapshots(
+            for tick, snapshot, other in recorded_snapshots(
                 logs, extra_topics, progress=on_progress if with_progress else None
             ):
-                batch.append(item)
+                if compare_topic is not None:
+                    recorded.append([p for t, _lt, p in other if t == compare_topic])
+                    other = [o for o in other if o[0] != compare_topic]
+                batch.append((tick, snapshot, other))
                 if len(batch) >= READER_BATCH_TICKS:
                     send(("ticks", batch, last[0]))
                     batch = []
                     last[0] = None
         except Exception as exc:  # raised in the parent after the ticks before it
             send(("ticks", batch, last[0]))
-            try:
-                pickle.dumps(exc)
-            except Exception:  # an exception that does not pickle: its text
-                exc = AuditError(f"{type(exc).__name__}: {exc}")
             send(("error", exc, None))
             return
         send(("ticks", batch, None))
         send(("end", [one.report for one in logs], last[0]))
-    except (BrokenPipeError, KeyboardInterrupt):
+        comparer.join()
+        if compared:
+            send(("compared", compared[0], None))
+    except (BrokenPipeError, ConnectionResetError, KeyboardInterrupt):
         pass  # the parent stopped reading (or was interrupted): nothing to say
     finally:
         conn.close()
+
+
+@dataclass
+class _ComparisonResult:
+    deviation: Deviation
+    sum_sq_position: float
+    sum_sq_heading: float
+    recorded_last: bytes | None
+
+
+class _StateComparison:
+    """The replayed ``/estimate/state`` of each tick against the recorded one: the
+    encoded bytes, else the decoded values, else the position and heading deviation."""
+
+    def __init__(self) -> None:
+        encoder = encoder_for_topic(STATE_TOPIC)
+        assert encoder is not None
+        self._encode = encoder.encode
+        self.dev = Deviation()
+        self.sum_sq_pos = self.sum_sq_head = 0.0
+        self.recorded: dict[int, bytes] = {}
+        self.recorded_last: bytes | None = None
+
+    def tick(self, recorded: list[bytes], replayed: list[dict[str, Any]]) -> None:
+        """``recorded``: the states recorded since the previous tick; ``replayed``: the
+        states the pipeline produced for this tick."""
+        for payload in recorded:
+            # the state record carries its tick index after a fixed prefix
+            self.recorded[_tick_of(payload)] = payload
+            self.recorded_last = payload
+        dev = self.dev
+        for msg in replayed:
+            rec = self.recorded.pop(msg["tick"], None)
+            if rec is None:
+                dev.only_replayed += 1
+                continue
+            dev.ticks_compared += 1
+            if self._encode(msg) == rec:
+                dev.bytes_identical += 1
+                dev.bit_identical += 1
+                continue
+            old = decode(rec)
+            if old == msg:
+                dev.bit_identical += 1
+                continue
+            err = math.hypot(msg["x_m"] - old["x_m"], msg["y_m"] - old["y_m"])
+            head = abs(_wrap(msg["theta_rad"] - old["theta_rad"]))
+            self.sum_sq_pos += err * err
+            self.sum_sq_head += head * head
+            if err > dev.max_position_m:
+                dev.max_position_m = err
+                dev.max_position_tick = msg["tick"]
+            dev.max_heading_rad = max(dev.max_heading_rad, head)
+
+    def result(self) -> _ComparisonResult:
+        # a state recorded for a tick the replay never reached (its raw topics were cut off)
+        self.dev.only_recorded = len(self.recorded)
+        return _ComparisonResult(self.dev, self.sum_sq_pos, self.sum_sq_head, self.recorded_last)
 
 
 def _reduce_by(builder: Callable[..., Any], cls: type) -> Callable[[Any], tuple[Any, Any]]:
@@ -795,31 +989,22 @@ def replay_log(
     if out_path is not None:
         writer = _ReplayWriter(out_path, log, config, source)
     bar = _Progress(f"replay {log.path.name}") if progress else None
-    state_encoder = encoder_for_topic(STATE_TOPIC)
-    assert state_encoder is not None
     passthrough = tuple(t for t in PASS_THROUGH if t in log.topics())
     extra = (STATE_TOPIC, DIAGNOSTICS, *passthrough)
     reopened: list[int] = []  # wall times of "backend reopened" diagnostics, ns
-    dev = Deviation()
-    sum_sq_pos = sum_sq_head = 0.0
-    recorded_states: dict[int, bytes] = {}
     replayed_last: dict[str, Any] | None = None
-    recorded_last: bytes | None = None
     ticks = 0
     first_tick = 0
     first_t = last_t = None
     started = time.perf_counter()
     completed = False
+    # the recorded states stay with the tick source, which compares them
+    tick_source = _tick_source(logs, extra, bar, reader_process, compare_topic=STATE_TOPIC)
     try:
-        for tick, snapshot, other in replay_ticks(
-            logs, extra, progress=bar, process=reader_process
-        ):
+        compare = tick_source.compare
+        for tick, snapshot, other in tick_source.ticks():
             for topic, log_time, payload in other:
-                if topic == STATE_TOPIC:
-                    # the state record carries its tick index after a fixed prefix
-                    recorded_states[_tick_of(payload)] = payload
-                    recorded_last = payload
-                elif topic == DIAGNOSTICS:
+                if topic == DIAGNOSTICS:
                     diag = decode(payload)
                     name = diag.get("name", "")
                     if name == "posd.hal" and "reopened" in diag.get("message", ""):
@@ -849,47 +1034,28 @@ def replay_log(
                         m.pose_in_frame(wall_t, "odom", start.x_m, start.y_m, start.theta_rad),
                     )
                 )
-            for topic, _log_time, msg in records:
-                if topic == STATE_TOPIC:
-                    replayed_last = msg
-                    rec = recorded_states.pop(msg["tick"], None)
-                    if rec is None:
-                        dev.only_replayed += 1
-                        continue
-                    dev.ticks_compared += 1
-                    if state_encoder.encode(msg) == rec:
-                        dev.bytes_identical += 1
-                        dev.bit_identical += 1
-                        continue
-                    old = decode(rec)
-                    if old == msg:
-                        dev.bit_identical += 1
-                        continue
-                    err = math.hypot(msg["x_m"] - old["x_m"], msg["y_m"] - old["y_m"])
-                    head = abs(_wrap(msg["theta_rad"] - old["theta_rad"]))
-                    sum_sq_pos += err * err
-                    sum_sq_head += head * head
-                    if err > dev.max_position_m:
-                        dev.max_position_m = err
-                        dev.max_position_tick = msg["tick"]
-                    dev.max_heading_rad = max(dev.max_heading_rad, head)
+            states = [msg for topic, _log_time, msg in records if topic == STATE_TOPIC]
+            if states:
+                replayed_last = states[-1]
+            compare(states)
             if writer is not None:
                 for topic, log_time, msg in records:
                     writer.write(topic, log_time, msg)
+        compared = tick_source.finish()
         completed = True
     finally:
+        tick_source.close()
         if bar is not None:
             bar.finish(completed)
         if writer is not None:
             writer.close()
     wall_seconds = time.perf_counter() - started
-    # a state recorded for a tick the replay never reached (its raw topics were cut off)
-    dev.only_recorded = len(recorded_states)
+    dev = compared.deviation
     if dev.ticks_compared:
-        dev.rms_position_m = math.sqrt(sum_sq_pos / dev.ticks_compared)
-        dev.rms_heading_rad = math.sqrt(sum_sq_head / dev.ticks_compared)
-    if recorded_last is not None and replayed_last is not None:
-        old = decode(recorded_last)
+        dev.rms_position_m = math.sqrt(compared.sum_sq_position / dev.ticks_compared)
+        dev.rms_heading_rad = math.sqrt(compared.sum_sq_heading / dev.ticks_compared)
+    if compared.recorded_last is not None and replayed_last is not None:
+        old = decode(compared.recorded_last)
         dev.recorded_end = (old["x_m"], old["y_m"], old["theta_rad"])
         dev.replayed_end = (replayed_last["x_m"], replayed_last["y_m"], replayed_last["theta_rad"])
         dev.end_point_m = math.hypot(
