@@ -102,7 +102,8 @@ class Estimators:
         self.last_pose = start
         self.restarts = 0
         self._covariance_takes: Any = None
-        """(flat indices of the pose block, n) once the fast path of
+        """(flat indices of the pose block and the diagonal, P's shape, pose block
+        length) once the fast path of
         :meth:`covariance_lists` was checked against the output's properties; False
         when it does not match them (the properties are used)"""
 
@@ -139,12 +140,14 @@ class Estimators:
         P = getattr(output, "covariance", None)
         if takes is None:
             takes = self._covariance_takes = _covariance_takes(output)
-        if takes and type(P) is np.ndarray and P.shape == (takes[1], takes[1]):
-            return P.take(takes[0]).tolist(), P.diagonal().tolist()
+        if takes and type(P) is np.ndarray and P.shape == takes[1]:
+            both = P.take(takes[0]).tolist()  # the pose block, then the diagonal
+            cut = takes[2]
+            return both[:cut], both[cut:]
         return list(output.pose_covariance), list(output.covariance_diagonal)
 
 
-def _covariance_takes(output: Any) -> tuple[Any, int] | bool:
+def _covariance_takes(output: Any) -> tuple[Any, tuple[int, int], int] | bool:
     """The fast path of :meth:`Estimators.covariance_lists` for this kind of output, or
     False when it would not give exactly the properties' values."""
     try:
@@ -155,11 +158,13 @@ def _covariance_takes(output: Any) -> tuple[Any, int] | bool:
     if type(P) is not np.ndarray or P.ndim != 2 or P.shape[0] != P.shape[1]:
         return False
     n = P.shape[0]
-    flat = np.array([i * n + j for i in POSE_INDICES for j in POSE_INDICES], dtype=np.intp)
-    fast = (P.take(flat).tolist(), P.diagonal().tolist())
+    pose = [i * n + j for i in POSE_INDICES for j in POSE_INDICES]
+    flat = np.array(pose + [i * n + i for i in range(n)], dtype=np.intp)
+    both = P.take(flat).tolist()
+    fast = (both[: len(pose)], both[len(pose) :])
     slow = (list(output.pose_covariance), list(output.covariance_diagonal))
     same = all(
         len(a) == len(b) and list(map(float.hex, a)) == list(map(float.hex, map(float, b)))
         for a, b in zip(fast, slow, strict=True)
     )
-    return (flat, n) if same else False
+    return (flat, (n, n), len(pose)) if same else False

@@ -645,8 +645,10 @@ class Pipeline:
         stats.last_pose = pose
         speed = out.speed_mps
         stats.last_speed_mps = speed
-        errors = dict(zip(out.error_names, out.error_estimates, strict=False))
-        if _all_finite_floats(errors.values()):
+        estimates = out.error_estimates
+        errors = dict(zip(out.error_names, estimates, strict=False))
+        if set(map(type, estimates)) <= _FLOAT_ONLY and _isfinite(sum(estimates)):
+            # exact, finite floats (a sum that overflowed takes the careful path)
             stats.sensor_errors = errors.copy()
         else:
             checked = {n: m.finite_or_none(v) for n, v in errors.items()}
@@ -837,13 +839,6 @@ _FRAME_POSITIONAL = tuple(f.name for f in dataclass_fields(SensorFrame)) == (
 def _as_float(value: Any) -> float:
     """A sample's value as a Python float (NaN for None)."""
     return math.nan if value is None else float(value)
-
-
-def _all_finite_floats(values: Iterable[Any]) -> bool:
-    """Every value an exact, finite float (a sum that overflows says no: the caller's
-    careful path then gives the same result)."""
-    values = tuple(values)
-    return set(map(type, values)) <= _FLOAT_ONLY and math.isfinite(sum(values))
 
 
 def _finite_list(values: Iterable[Any]) -> list[float | None]:
