@@ -7,15 +7,21 @@ The log: without ``--log`` a fresh one is generated with the daemon's offline mo
 scenario, ticks back to back, the same pipeline and MCAP writer as a live run). Then, in
 this process, interleaved ``--repeats`` times:
 
-- ``read``: the raw topics rebuilt into ticks only (:func:`services.audit.replay.
-  recorded_snapshots`), the floor set by reading;
+- ``read``: the raw topics rebuilt into ticks only, in this process (:func:`services.
+  audit.replay.recorded_snapshots`), the floor set by reading on one core;
+- ``read_process``: the same ticks from the reader process (:func:`services.audit.
+  replay.replay_ticks`), wall time and this process's CPU time (what reading costs the
+  replay's main process when the second process has a core of its own);
 - ``replay``: ``posd replay LOG`` (prefilters + filter + the bit-identity comparison with
-  the recorded ``/estimate/state``);
-- ``replay_out``: the same writing the replayed MCAP (``--out``).
+  the recorded ``/estimate/state``), as it runs by default (reading and comparing in a
+  second process where one can be forked);
+- ``replay_inline``: the same in one process (``reader_process=False``);
+- ``replay_out``: the default replay writing the replayed MCAP (``--out``).
 
 It prints the log's length, the median wall time and speed-up (log seconds / wall
 seconds) of each, the per-tick cost, whether the replay was bit-identical, and whether
-the 200x target was met. Machine load is recorded (``os.getloadavg``) beside the figures.
+the 200x target was met. Machine load is recorded (``os.getloadavg``) beside the figures:
+the two-process figures depend on a second core being free.
 """
 
 from __future__ import annotations
@@ -71,8 +77,20 @@ def _time_read(path: Path) -> tuple[float, int]:
     return time.perf_counter() - started, ticks
 
 
+def _time_read_process(path: Path) -> tuple[float, float, int]:
+    """(wall s, this process's CPU s, ticks) of the ticks from the reader process."""
+    from services.audit.mcap_read import McapLog
+    from services.audit.replay import replay_ticks
+
+    log = McapLog.open(path)
+    started, cpu = time.perf_counter(), time.process_time()
+    extra = ("/estimate/state", "/truth/pose")
+    ticks = sum(1 for _ in replay_ticks([log], extra, process=True))
+    return time.perf_counter() - started, time.process_time() - cpu, ticks
+
+
 def run(log_path: Path | None, minutes: float, repeats: int) -> dict[str, Any]:
-    from services.audit.replay import replay_log
+    from services.audit.replay import reader_process_available, replay_log
 
     load_start = os.getloadavg()
     with tempfile.TemporaryDirectory(prefix="bench-replay-") as tmp:
@@ -82,7 +100,10 @@ def run(log_path: Path | None, minutes: float, repeats: int) -> dict[str, Any]:
             log_path, generated_s = generate_log(minutes, tmp_dir / "log")
         size = log_path.stat().st_size
         read_s: list[float] = []
+        read_process_s: list[float] = []
+        read_process_cpu_s: list[float] = []
         replay_s: list[float] = []
+        inline_s: list[float] = []
         out_s: list[float] = []
         identical: list[bool] = []
         ticks = 0
@@ -90,19 +111,29 @@ def run(log_path: Path | None, minutes: float, repeats: int) -> dict[str, Any]:
         for k in range(repeats):
             wall, ticks = _time_read(log_path)
             read_s.append(wall)
+            wall, cpu, _ticks = _time_read_process(log_path)
+            read_process_s.append(wall)
+            read_process_cpu_s.append(cpu)
             res = replay_log(log_path)
             replay_s.append(res.wall_seconds)
             identical.append(res.identical)
             log_seconds = res.log_seconds
+            res_inline = replay_log(log_path, reader_process=False)
+            inline_s.append(res_inline.wall_seconds)
+            identical.append(res_inline.identical)
             out = tmp_dir / f"replayed-{k}.mcap"
             res_out = replay_log(log_path, out=out)
             out_s.append(res_out.wall_seconds)
             identical.append(res_out.identical)
             out.unlink()
     med_read = statistics.median(read_s)
+    med_read_process = statistics.median(read_process_s)
+    med_read_process_cpu = statistics.median(read_process_cpu_s)
     med_replay = statistics.median(replay_s)
+    med_inline = statistics.median(inline_s)
     med_out = statistics.median(out_s)
     speedup = log_seconds / med_replay
+    per_tick = 1e6 / max(ticks, 1)
     return {
         "log": str(log_path) if generated_s is None else "generated (posd run --offline)",
         "log_generated_in_s": generated_s,
@@ -110,18 +141,30 @@ def run(log_path: Path | None, minutes: float, repeats: int) -> dict[str, Any]:
         "log_bytes": size,
         "ticks": ticks,
         "repeats": repeats,
+        "reader_process": reader_process_available(),
         "read_s": read_s,
+        "read_process_s": read_process_s,
+        "read_process_cpu_s": read_process_cpu_s,
         "replay_s": replay_s,
+        "replay_inline_s": inline_s,
         "replay_out_s": out_s,
         "read_median_s": med_read,
+        "read_process_median_s": med_read_process,
+        "read_process_cpu_median_s": med_read_process_cpu,
         "replay_median_s": med_replay,
+        "replay_inline_median_s": med_inline,
         "replay_out_median_s": med_out,
         "read_speedup": log_seconds / med_read,
+        "read_process_speedup": log_seconds / med_read_process,
         "replay_speedup": speedup,
+        "replay_inline_speedup": log_seconds / med_inline,
         "replay_out_speedup": log_seconds / med_out,
-        "read_us_per_tick": 1e6 * med_read / max(ticks, 1),
-        "replay_us_per_tick": 1e6 * med_replay / max(ticks, 1),
-        "replay_out_us_per_tick": 1e6 * med_out / max(ticks, 1),
+        "read_us_per_tick": med_read * per_tick,
+        "read_process_us_per_tick": med_read_process * per_tick,
+        "read_process_cpu_us_per_tick": med_read_process_cpu * per_tick,
+        "replay_us_per_tick": med_replay * per_tick,
+        "replay_inline_us_per_tick": med_inline * per_tick,
+        "replay_out_us_per_tick": med_out * per_tick,
         "bit_identical": all(identical),
         "target_speedup": TARGET_SPEEDUP,
         "meets_target": speedup >= TARGET_SPEEDUP,
@@ -150,9 +193,17 @@ def main(argv: list[str] | None = None) -> int:
         f"  log        {r['log_seconds']:.1f} s, {r['ticks']} ticks, "
         f"{r['log_bytes'] / 1e6:.1f} MB ({r['log']}{gen})",
         f"  read       median {r['read_median_s']:.2f} s: {r['read_speedup']:.0f}x real time "
-        f"({r['read_us_per_tick']:.0f} us/tick; raw topics -> ticks only)",
+        f"({r['read_us_per_tick']:.0f} us/tick; raw topics -> ticks only, one process)",
+        f"  read/proc  median {r['read_process_median_s']:.2f} s: "
+        f"{r['read_process_speedup']:.0f}x real time; main process CPU "
+        f"{r['read_process_cpu_median_s']:.2f} s ({r['read_process_cpu_us_per_tick']:.0f} "
+        "us/tick; ticks from the reader process)",
         f"  replay     median {r['replay_median_s']:.2f} s: {r['replay_speedup']:.1f}x real time "
-        f"({r['replay_us_per_tick']:.0f} us/tick; prefilters + filter + comparison)",
+        f"({r['replay_us_per_tick']:.0f} us/tick; prefilters + filter + comparison; reader "
+        f"process {'on' if r['reader_process'] else 'off'})",
+        f"  inline     median {r['replay_inline_median_s']:.2f} s: "
+        f"{r['replay_inline_speedup']:.1f}x real time ({r['replay_inline_us_per_tick']:.0f} "
+        "us/tick; the same in one process)",
         f"  replay+out median {r['replay_out_median_s']:.2f} s: {r['replay_out_speedup']:.1f}x "
         f"real time ({r['replay_out_us_per_tick']:.0f} us/tick; also writing the new MCAP)",
         f"  identical  {'yes' if r['bit_identical'] else 'NO'} (every replay vs the recorded "

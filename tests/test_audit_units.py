@@ -319,9 +319,16 @@ def test_a_bad_payload_fails_the_same_way_in_the_reader_process(
 
 
 def test_the_reader_process_stops_when_the_replay_does(daemon_log: Path) -> None:
-    ticks = replay_ticks([McapLog.open(daemon_log)], process=True)
-    next(ticks)
-    ticks.close()
+    from services.audit.replay import _ProcessTicks
+
+    for stop_after in (1, 10_000):
+        source = _ProcessTicks([McapLog.open(daemon_log)], (), None, "/estimate/state")
+        for k, _item in enumerate(source.ticks()):
+            if k + 1 == stop_after:
+                break
+        source.close()
+        # it ended by itself when this end closed (not killed at the join's timeout)
+        assert source._child.exitcode == 0
     assert not multiprocessing.active_children()
 
 

@@ -440,7 +440,14 @@ class _ProcessTicks:
         self._conn, child_conn = ctx.Pipe(duplex=True)
         self._child = ctx.Process(
             target=_reader_main,
-            args=(child_conn, self._logs, extra_topics, progress is not None, compare_topic),
+            args=(
+                child_conn,
+                self._conn,
+                self._logs,
+                extra_topics,
+                progress is not None,
+                compare_topic,
+            ),
             name="posd-replay-reader",
             daemon=True,
         )
@@ -514,6 +521,7 @@ def _tick_source(
 
 def _reader_main(
     conn: Any,
+    parent_end: Any,
     logs: list[McapLog],
     extra_topics: tuple[str, ...],
     with_progress: bool,
@@ -523,7 +531,10 @@ def _reader_main(
     :data:`READER_BATCH_TICKS`, ``("ticks", [...], progress)``, then ``("end", reports,
     progress)`` or ``("error", exception, progress)``; meanwhile a thread compares the
     replayed states the parent sends (``("states", [pickled list per tick])``, then
-    ``("done", None)``) and the answer is ``("compared", result, None)``."""
+    ``("done", None)``) and the answer is ``("compared", result, None)``.
+    ``parent_end``: the parent's end of the connection, inherited by the fork and closed
+    here at once (else the child would never see the parent close it)."""
+    parent_end.close()
     import collections
     import io
     import pickle
@@ -552,7 +563,8 @@ def _reader_main(
                 buffer.seek(0)
                 buffer.truncate()
                 pickler.dump(("error", AuditError(f"{type(exc).__name__}: {exc}"), None))
-            conn.send_bytes(buffer.getbuffer())
+            with buffer.getbuffer() as view:
+                conn.send_bytes(view)
 
     recorded: collections.deque[list[bytes]] = collections.deque()
     compared: list[_ComparisonResult] = []
@@ -589,6 +601,8 @@ def _reader_main(
                     send(("ticks", batch, last[0]))
                     batch = []
                     last[0] = None
+        except (BrokenPipeError, ConnectionResetError):
+            raise  # the parent went away: below
         except Exception as exc:  # raised in the parent after the ticks before it
             send(("ticks", batch, last[0]))
             send(("error", exc, None))
