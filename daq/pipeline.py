@@ -40,8 +40,8 @@ RECORDS_ALL = "all"
 """Pipeline(records=...): every topic of a tick (the daemon, ``posd replay --out``)"""
 RECORDS_STATE = "state"
 """Pipeline(records=...): only ``/estimate/state`` and ``/diagnostics`` (``posd replay``
-comparing estimates without writing a file); the estimates, the stats and the
-diagnostics are exactly those of RECORDS_ALL"""
+comparing estimates without writing a file; the baselines are not stepped); the
+estimates, the stats and the diagnostics are exactly those of RECORDS_ALL"""
 
 _UNITS = {
     Role.YAW_RATE: "rad/s",
@@ -162,8 +162,9 @@ class Pipeline:
     has_truth: write ``/truth/pose``.
     on_diagnostic: also called with (level, text) for each ``/diagnostics`` record.
     records: RECORDS_ALL (every topic) or RECORDS_STATE (only ``/estimate/state`` and
-        ``/diagnostics``: what a replay that writes no file compares; the per-tick work
-        left out is building the other records, nothing that feeds the estimators).
+        ``/diagnostics``: what a replay that writes no file compares; left out are
+        building the other records and stepping the baselines, which feed only their
+        ``/baseline/*/pose`` records, nothing the filter, its stats or diagnostics use).
     """
 
     def __init__(
@@ -199,7 +200,11 @@ class Pipeline:
         self.has_truth = has_truth
         self.has_can = has_can
         self.on_diagnostic = on_diagnostic
-        self.estimators = Estimators(geometry, fusion_doc, start, baselines=baselines)
+        # the baselines feed only their /baseline/<name>/pose records: RECORDS_STATE
+        # leaves them out (the filter, its stats and diagnostics do not depend on them)
+        self.estimators = Estimators(
+            geometry, fusion_doc, start, baselines=baselines and self._all_records
+        )
         self.stats = PipelineStats()
         self.status_sources: set[str] = set()
         rate = 1e9 / period_ns

@@ -114,6 +114,7 @@ def test_state_records_mode_gives_the_same_estimates_stats_and_diagnostics() -> 
             (t, lt, m.generic_encode(msg)) for t, lt, msg in b
         ]
     assert full.stats == lean.stats
+    assert full.estimators.baselines and not lean.estimators.baselines  # not stepped
     assert full.stats.sensor_faults >= 2 and full.stats.diagnostics > 0
     assert set(lean.topics()) == set(kept)
     assert set(full.topics()) > set(kept)
