@@ -12,8 +12,10 @@ alike:
 - ``process_no_estimators``: the same on a fresh pipeline whose ``estimators.step``
   returns the results recorded in the first pass (same outputs, no filter or baseline
   work): the pipeline's own cost (prefilters, the SensorFrame, record building);
-- ``process_replay``: as ``process_no_estimators`` with the pipeline built the way
-  ``posd replay`` builds it when it writes no file (``records="state"``: only
+- ``process_state``: ``process`` (estimators included) with the pipeline built the
+  way ``posd replay`` builds it when it writes no file (``records="state"``: the
+  baselines are not stepped, only ``/estimate/state`` and ``/diagnostics`` are built);
+- ``process_replay``: as ``process_no_estimators`` with ``records="state"`` (only
   ``/estimate/state`` and ``/diagnostics``), when the pipeline has that option;
 - ``encode``: every record of a tick encoded by its topic's encoder (what the MCAP
   writer thread does before the mcap record), and beside it the generic compact-JSON
@@ -191,6 +193,7 @@ def measure(seconds: float, repeats: int) -> dict[str, Any]:
     full: list[int] = []
     own: list[int] = []
     replay: list[int] = []
+    state_full: list[int] = []
     enc_ns: list[int] = []
     generic_ns: list[int] = []
     write_ns: list[int] = []
@@ -211,6 +214,7 @@ def measure(seconds: float, repeats: int) -> dict[str, Any]:
             canned.estimators.step = _canned(results)
             own += _time_process(canned, ticks)
             if has_replay_option:
+                state_full += _time_process(_pipeline(cfg, params, first, records="state"), ticks)
                 lean = _pipeline(cfg, params, first, records="state")
                 lean.estimators.step = _canned(results)
                 replay += _time_process(lean, ticks)
@@ -248,6 +252,7 @@ def measure(seconds: float, repeats: int) -> dict[str, Any]:
         "process": full_s,
         "process_no_estimators": own_s,
         "process_replay": _stats(replay) if replay else None,
+        "process_state": _stats(state_full) if state_full else None,
         "estimators_share_median_us": full_s["median_us"] - own_s["median_us"],
         "encode": enc_s,
         "encode_generic": gen_s,
@@ -288,6 +293,7 @@ def main(argv: list[str] | None = None) -> int:
     ]
     if r["process_replay"] is not None:
         lines.append(line("  records='state'", r["process_replay"]))
+        lines.insert(2, line("  records='state'", r["process_state"]))
     lines += [
         line("encode (per-schema)", r["encode"]),
         line("encode (generic JSON)", r["encode_generic"]),
