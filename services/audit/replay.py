@@ -710,6 +710,7 @@ class _ReplayWriter:
     def __init__(self, path: Path, source: McapLog, config: Any, config_source: str) -> None:
         from mcap.writer import CompressionType, Writer
 
+        from daq.mcap_writer import chunk_appender
         from services.config import effective_document, to_toml
 
         try:
@@ -719,11 +720,15 @@ class _ReplayWriter:
         except OSError as exc:
             raise OutputError(f"--out {path}: cannot write: {exc.strerror or exc}") from None
         self.path = path
-        self._writer = Writer(self._fh, compression=CompressionType.ZSTD, chunk_size=1 << 20)
+        chunk_size = 1 << 20
+        self._writer = Writer(self._fh, compression=CompressionType.ZSTD, chunk_size=chunk_size)
         self._writer.start(profile="", library="posd replay")
+        # the daemon's one-call add_message (the same bytes as the writer's own)
+        self._add_message = chunk_appender(self._writer, chunk_size)
         self._channels: dict[str, int] = {}
         self._schemas: dict[str, int] = {}
         self._encoders: dict[str, Any] = {}
+        self._routes: dict[str, tuple[int, Callable[[Any], bytes]]] = {}
         md = dict(source.posd_metadata())
         import json
 
@@ -760,8 +765,20 @@ class _ReplayWriter:
     def write(self, topic: str, log_time: int, message: Any) -> None:
         cid = self._channel(topic)
         data = message if isinstance(message, bytes) else self._encoders[topic].encode(message)
-        self._writer.add_message(cid, log_time, data, log_time)
+        self._add_message(cid, log_time, data, log_time)
         self.messages += 1
+
+    def write_all(self, records: list[tuple[str, int, Any]]) -> None:
+        """:meth:`write` of each record (the pipeline's records of one tick)."""
+        routes = self._routes
+        add = self._add_message
+        for topic, log_time, message in records:
+            route = routes.get(topic)
+            if route is None:
+                route = routes[topic] = (self._channel(topic), self._encoders[topic].encode)
+            cid, encode = route
+            add(cid, log_time, message if type(message) is bytes else encode(message), log_time)
+        self.messages += len(records)
 
     def close(self) -> None:
         self._writer.finish()  # type: ignore[no-untyped-call]
@@ -1053,8 +1070,7 @@ def replay_log(
                 replayed_last = states[-1]
             compare(states)
             if writer is not None:
-                for topic, log_time, msg in records:
-                    writer.write(topic, log_time, msg)
+                writer.write_all(records)
         compared = tick_source.finish()
         completed = True
     finally:
