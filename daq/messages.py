@@ -6,9 +6,11 @@ Every channel posd writes has a JSON Schema:
 - the Foxglove well-known messages (``foxglove.PoseInFrame``, ``foxglove.FrameTransform``,
   ``foxglove.Log``) use Foxglove's official schema files from ``daq/schemas/`` verbatim.
 
-On the hot path the pipeline builds plain dicts with the builders in this module (one
-C-level ``json.dumps`` per message in the writer thread; constructing a pydantic model
-per message per tick would cost more than the whole filter step). The test suite checks
+On the hot path the pipeline builds plain dicts with the builders in this module, and
+the writer thread encodes each with its schema's encoder (:func:`encoder_for`: a
+template compiled for the message's shape, or the C JSON encoder; the same bytes either
+way; constructing a pydantic model per message per tick would cost more than the whole
+filter step). The test suite checks
 every recorded message against its channel's schema with ``jsonschema``, so the builders
 and the models cannot drift apart.
 
@@ -283,12 +285,16 @@ def generic_encode(message: Any) -> bytes:
 # A message's shape is a FieldSpec: ("obj", ((key, spec), ...)) with leaves "int",
 # "float", "str", "bool", "int?", "float?", "str?" (None allowed), "any" (encoded
 # generically), ("list", leaf) and ("map", "float") (dict[str, float]). The compiled
-# encoder checks the shape in one pass (exact dict/list types, the key order, exact int /
-# float / str / bool types, finite floats) and formats the whole message with one
-# %-format of a template whose keys are pre-encoded; floats use float.__repr__ (what the
-# C encoder uses), ints int.__repr__, strings the C encoder's own string escaper. A
-# message that does not match falls back to the generic encoder, so the bytes (and the
-# ValueError / TypeError for NaN, inf or a foreign type) are always the generic ones.
+# encoder checks the shape in one pass (exact dict types and key order of the objects,
+# exact int / float / str / bool leaves, finite floats) and formats the whole message
+# with one %-format of a template whose keys are pre-encoded; floats use float.__repr__
+# (what the C encoder uses), ints int.__repr__, strings the C encoder's own escaper,
+# lists and maps the C encoder itself. A message that does not match falls back to the
+# generic encoder, so the bytes (and the ValueError / TypeError for NaN, inf or a foreign
+# type) are always the generic ones. What it saves is the C encoder's per-object work
+# (item lists, key encoding, chunk joins): 10-25 % of a small message; a float's repr
+# (~0.3-0.8 us for 17 digits) is the same work either way, so /estimate/state (36 floats)
+# and /fusion/status/* keep the generic encoder (encoder_for).
 
 FieldSpec = Any
 """("obj", ((key, spec), ...)) | leaf | ("list", leaf) | ("map", "float")"""
