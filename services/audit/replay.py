@@ -33,7 +33,13 @@ from pathlib import Path
 from typing import Any, TypeVar
 
 from daq import messages as m
-from daq.pipeline import ChannelInfo, Pipeline, encoder_for_topic
+from daq.pipeline import (
+    RECORDS_ALL,
+    RECORDS_STATE,
+    ChannelInfo,
+    Pipeline,
+    encoder_for_topic,
+)
 from daq.sampler import Tick
 from fusion.types import Pose2D, VehicleGeometry
 from hal.clock import WallClock
@@ -1013,6 +1019,9 @@ def replay_log(
             has_truth=False,  # no truth in the raw topics: /truth/pose is copied through
             has_can=False,
             baselines=config.daq.baselines,
+            # no output file: only /estimate/state (compared) and /diagnostics are built
+            # and the baselines are not stepped; the estimates are the same either way
+            records=RECORDS_ALL if out_path is not None else RECORDS_STATE,
         )
 
     pipeline: Pipeline | None = None
@@ -1020,7 +1029,8 @@ def replay_log(
     if out_path is not None:
         writer = _ReplayWriter(out_path, log, config, source)
     bar = _Progress(f"replay {log.path.name}") if progress else None
-    passthrough = tuple(t for t in PASS_THROUGH if t in log.topics())
+    # copied into the replayed log only: not read without one
+    passthrough = tuple(t for t in PASS_THROUGH if t in log.topics() and writer is not None)
     extra = (STATE_TOPIC, DIAGNOSTICS, *passthrough)
     reopened: list[int] = []  # wall times of "backend reopened" diagnostics, ns
     replayed_last: dict[str, Any] | None = None
