@@ -475,3 +475,21 @@ def test_replay_reads_and_compares_alike_in_both_ways(daemon_log: Path, tmp_path
         ]  # /daq/timing holds the measured processing times
         assert written[0] == written[1] and len(written[0]) > 10 * inline.ticks
     assert not multiprocessing.active_children()
+
+
+def test_a_killed_reader_process_is_reported(daemon_log: Path) -> None:
+    import os
+    import signal
+
+    from services.audit.replay import _ProcessTicks
+
+    source = _ProcessTicks([McapLog.open(daemon_log)], (), None, "/estimate/state")
+    ticks = source.ticks()
+    next(ticks)
+    os.kill(source._child.pid, signal.SIGKILL)  # type: ignore[arg-type]
+    with pytest.raises(AuditError, match=r"reader process ended without a result \(exit code -9\)"):
+        for _item in ticks:  # the ticks already sent, then the end of the stream
+            source.compare([])
+        source.finish()  # (if the child had sent every tick before it was killed)
+    source.close()
+    assert not multiprocessing.active_children()

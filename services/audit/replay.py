@@ -460,15 +460,24 @@ class _ProcessTicks:
         self._child.start()
         child_conn.close()
 
+    def _died(self) -> AuditError:
+        self._child.join(5.0)
+        return AuditError(
+            f"{self._logs[0].path}: the replay's reader process ended without a result "
+            f"(exit code {self._child.exitcode})"
+        )
+
+    def _send(self, message: tuple[str, Any]) -> None:
+        try:
+            self._conn.send_bytes(self._dumps(message, -1))
+        except OSError:  # the child is gone (EPIPE, ECONNRESET)
+            raise self._died() from None
+
     def _receive(self) -> tuple[str, Any]:
         try:
             kind, body, done = self._loads(self._conn.recv_bytes())
         except (EOFError, OSError):
-            self._child.join(5.0)
-            raise AuditError(
-                f"{self._logs[0].path}: the replay's reader process ended without a result "
-                f"(exit code {self._child.exitcode})"
-            ) from None
+            raise self._died() from None
         if done is not None and self._progress is not None:
             self._progress(*done)
         if kind == "error":
@@ -492,12 +501,12 @@ class _ProcessTicks:
             self._send_pending()
 
     def _send_pending(self) -> None:
-        self._conn.send_bytes(self._dumps(("states", self._pending), -1))
+        self._send(("states", self._pending))
         self._pending = []
 
     def finish(self) -> _ComparisonResult:
         self._send_pending()
-        self._conn.send_bytes(self._dumps(("done", None), -1))
+        self._send(("done", None))
         kind, body = self._receive()
         if kind != "compared":  # pragma: no cover - the protocol has no other answer
             raise AuditError(f"the replay's reader process answered {kind!r}")
