@@ -549,11 +549,14 @@ def _reader_main(
     ``("done", None)``) and the answer is ``("compared", result, None)``.
     ``parent_end``: the parent's end of the connection, inherited by the fork and closed
     here at once (else the child would never see the parent close it)."""
-    parent_end.close()
     import collections
+    import gc
     import io
     import pickle
     import threading
+
+    parent_end.close()
+    gc.freeze()  # the inherited heap: not scanned (nor its pages copied) by collections here
 
     last: list[tuple[int, int] | None] = [None]
 
