@@ -23,7 +23,6 @@ bit-identical; otherwise the position and heading deviation enter the max and RM
 from __future__ import annotations
 
 import math
-import operator
 import os
 import sys
 import time
@@ -183,15 +182,44 @@ def recorded_snapshots(
 
     The hot loop of ``posd replay``'s reading (about 7 messages per tick): messages come a
     chunk at a time, payloads are decoded as :func:`~services.audit.mcap_read.decode`
-    does, roles and reasons are looked up by value, and samples, snapshots and ticks are
-    built by :func:`_slots_builder` (the same objects as their constructors build)."""
+    does, roles and reasons are looked up by value (:func:`_recorded_rows`), and samples,
+    snapshots and ticks are built by :func:`_slots_builder` (the same objects as their
+    constructors build; :func:`_built_tick`)."""
+    built = _built_tick
+    for row in _recorded_rows(log, extra_topics, progress):
+        yield built(row)
+
+
+TickRow = tuple[int, int, dict[Role, tuple[Any, ...]], bool, list[tuple[str, int, bytes]]]
+"""one recorded tick before its objects are built: ``(index, t_tick_ns, {role: Sample
+fields in order}, any sample invalid, other)`` (plain values: cheap to pickle)"""
+
+
+def _built_tick(row: TickRow) -> tuple[Tick, Snapshot, list[tuple[str, int, bytes]]]:
+    index, t_tick, fields_by_role, faulty, other = row
+    new_sample = _new_sample
+    samples = {role: new_sample(*values) for role, values in fields_by_role.items()}
+    faults = tuple(s for s in samples.values() if not s.valid) if faulty else ()
+    return (
+        _new_tick(index, t_tick, t_tick, 0, 0, (), False),
+        _new_snapshot(t_tick, samples, None, 0, faults),
+        other,
+    )
+
+
+def _recorded_rows(
+    log: McapLog | Sequence[McapLog],
+    extra_topics: tuple[str, ...],
+    progress: ProgressFn | None,
+) -> Generator[TickRow, None, None]:
+    """:func:`recorded_snapshots` before the objects are built."""
     logs = [log] if isinstance(log, McapLog) else list(log)
     for one in logs:
         if not any(t.startswith("/raw/") and t != "/raw/can" for t in one.topics()):
             raise AuditError(f"{one.path}: no /raw/* topics to replay from")
     seen = False
     current: int | None = None
-    samples: dict[Role, Sample] = {}
+    samples: dict[Role, tuple[Any, ...]] = {}
     faulty = False
     t_tick = 0
     other: list[tuple[str, int, bytes]] = []
@@ -200,7 +228,6 @@ def recorded_snapshots(
     scan, text_of, slow_decode = scan_json, bytes.decode, decode
     roles, reasons = _ROLE_BY_VALUE, _REASON_BY_VALUE
     counter_kind, code_kind, nan = ChannelKind.COUNTER, ChannelKind.CODE, math.nan
-    new_sample, new_snapshot, new_tick = _new_sample, _new_snapshot, _new_tick
     for batch in _chained(logs, extra_topics, progress):
         for topic, log_time, _publish_time, payload in batch:
             if topic in extras:
@@ -217,12 +244,7 @@ def recorded_snapshots(
                 msg = slow_decode(payload)
             tick_index = msg["tick"]
             if tick_index != current and current is not None:
-                faults = tuple(s for s in samples.values() if not s.valid) if faulty else ()
-                yield (
-                    new_tick(current, t_tick, t_tick, 0, 0, (), False),
-                    new_snapshot(t_tick, samples, None, 0, faults),
-                    other,
-                )
+                yield current, t_tick, samples, faulty, other
                 samples = {}
                 faulty = False
                 other = []
@@ -253,7 +275,7 @@ def recorded_snapshots(
                 reason = Reason(reason_value)
             if not valid:
                 faulty = True
-            samples[role] = new_sample(
+            samples[role] = (  # the fields of Sample, in order
                 channel,
                 role,
                 counter_kind if is_counter else code_kind,
@@ -266,12 +288,7 @@ def recorded_snapshots(
                 msg.get("detail", ""),
             )
     if current is not None and samples:
-        faults = tuple(s for s in samples.values() if not s.valid) if faulty else ()
-        yield (
-            new_tick(current, t_tick, t_tick, 0, 0, (), False),
-            new_snapshot(t_tick, samples, None, 0, faults),
-            other,
-        )
+        yield current, t_tick, samples, faulty, other
     if not seen:
         raise AuditError(
             f"{logs[0].path}: the /raw/* topics hold no samples (the backend delivered no data): "
@@ -337,7 +354,7 @@ def _chained(
 # -- reading in a second process ---------------------------------------------------------
 
 READER_BATCH_TICKS = 64
-"""ticks per message from the reader process (about 130 kB pickled)"""
+"""ticks per message from the reader process (about 20 kB pickled)"""
 
 
 def reader_process_available() -> bool:
@@ -373,8 +390,9 @@ def replay_ticks(
 ) -> Iterator[tuple[Tick, Snapshot, list[tuple[str, int, bytes]]]]:
     """:func:`recorded_snapshots`, read in a second process (``process``: True; None:
     when :func:`reader_process_available`): a forked child scans, decompresses and
-    decodes the file and sends the ticks here pickled in batches, so this process only
-    unpickles them (half the cost of reading) and the two run on two cores. The same
+    decodes the file and sends the ticks here in batches, as plain :data:`TickRow` values
+    (cheap to pickle), so this process only unpickles them and builds the objects (a
+    third of the cost of reading) and the two run on two cores. The same
     ticks, the same errors (the child's exception is raised here, after the ticks read
     before it) and the same :attr:`McapLog.report` afterwards as in process."""
     source = _tick_source(logs, extra_topics, progress, process, compare_topic=None)
@@ -485,10 +503,11 @@ class _ProcessTicks:
         return kind, body
 
     def ticks(self) -> Iterator[tuple[Tick, Snapshot, list[tuple[str, int, bytes]]]]:
+        built = _built_tick  # the child sends rows: the objects are built here
         while True:
             kind, body = self._receive()
             if kind == "ticks":
-                yield from body
+                yield from map(built, body)
             elif kind == "end":
                 for one, report in zip(self._logs, body, strict=True):
                     one.report = report
@@ -565,7 +584,6 @@ def _reader_main(
 
     buffer = io.BytesIO()
     pickler = pickle.Pickler(buffer, protocol=pickle.HIGHEST_PROTOCOL)
-    pickler.dispatch_table = _READER_PICKLING
     send_lock = threading.Lock()
 
     def send(message: tuple[str, Any, Any]) -> None:
@@ -605,16 +623,16 @@ def _reader_main(
 
     comparer = threading.Thread(target=compare, name="compare", daemon=True)
     comparer.start()
-    batch: list[tuple[Tick, Snapshot, list[tuple[str, int, bytes]]]] = []
+    batch: list[TickRow] = []
     try:
         try:
-            for tick, snapshot, other in recorded_snapshots(
-                logs, extra_topics, progress=on_progress if with_progress else None
-            ):
+            for row in _recorded_rows(logs, extra_topics, on_progress if with_progress else None):
                 if compare_topic is not None:
+                    index, t_tick, fields_by_role, faulty, other = row
                     recorded.append([p for t, _lt, p in other if t == compare_topic])
                     other = [o for o in other if o[0] != compare_topic]
-                batch.append((tick, snapshot, other))
+                    row = (index, t_tick, fields_by_role, faulty, other)
+                batch.append(row)
                 if len(batch) >= READER_BATCH_TICKS:
                     send(("ticks", batch, last[0]))
                     batch = []
@@ -692,24 +710,6 @@ class _StateComparison:
         # a state recorded for a tick the replay never reached (its raw topics were cut off)
         self.dev.only_recorded = len(self.recorded)
         return _ComparisonResult(self.dev, self.sum_sq_pos, self.sum_sq_head, self.recorded_last)
-
-
-def _reduce_by(builder: Callable[..., Any], cls: type) -> Callable[[Any], tuple[Any, Any]]:
-    values = operator.attrgetter(*(f.name for f in fields(cls)))
-
-    def reduce(obj: Any) -> tuple[Any, Any]:
-        return builder, values(obj)
-
-    return reduce
-
-
-_READER_PICKLING: dict[type, Callable[[Any], tuple[Any, Any]]] = {
-    Sample: _reduce_by(_new_sample, Sample),
-    Snapshot: _reduce_by(_new_snapshot, Snapshot),
-    Tick: _reduce_by(_new_tick, Tick),
-}
-"""samples, snapshots and ticks pickled as calls of their slot builders (unpickling
-them costs a quarter of their dataclass pickling)"""
 
 
 def log_file_size(log: McapLog) -> int:
