@@ -18,6 +18,11 @@ config (the ``posd`` metadata record) or from ``--config FILE``:
 The replayed ``/estimate/state`` of every tick is compared with the recorded one: equal
 bytes (or, for a log written by another encoder version, equal decoded values) count as
 bit-identical; otherwise the position and heading deviation enter the max and RMS.
+
+Two cores: by default the log is read, and the states compared, in a forked reader
+process (:func:`replay_ticks`, :class:`_ProcessTicks`), while this process runs the
+pipeline; ``replay_log(..., reader_process=False)`` does all of it here, with the same
+result (tested). ``python -m bench.replay`` measures both.
 """
 
 from __future__ import annotations
