@@ -493,3 +493,19 @@ def test_a_killed_reader_process_is_reported(daemon_log: Path) -> None:
         source.finish()  # (if the child had sent every tick before it was killed)
     source.close()
     assert not multiprocessing.active_children()
+
+
+def test_replay_reads_here_when_no_process_can_be_started(
+    daemon_log: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import services.audit.replay as replay_module
+
+    def no_fork(*_args: object) -> None:
+        raise BlockingIOError(11, "Resource temporarily unavailable")
+
+    monkeypatch.setattr(replay_module, "_ProcessTicks", no_fork)
+    monkeypatch.setattr(replay_module, "reader_process_available", lambda: True)
+    res = replay_log(daemon_log)  # the default: falls back to reading here
+    assert res.identical and res.ticks == 600
+    with pytest.raises(BlockingIOError):
+        replay_log(daemon_log, reader_process=True)

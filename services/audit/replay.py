@@ -552,10 +552,16 @@ def _tick_source(
     process: bool | None,
     compare_topic: str | None,
 ) -> _InlineTicks | _ProcessTicks:
-    if process is None:
-        process = reader_process_available()
-    cls = _ProcessTicks if process else _InlineTicks
-    return cls(logs, extra_topics, progress, compare_topic)
+    """The reader process when ``process`` (None: :func:`reader_process_available`, and
+    reading here if no process can be started), else reading here."""
+    if process is False or (process is None and not reader_process_available()):
+        return _InlineTicks(logs, extra_topics, progress, compare_topic)
+    try:
+        return _ProcessTicks(logs, extra_topics, progress, compare_topic)
+    except OSError:  # no process to be had (limits)
+        if process:
+            raise
+        return _InlineTicks(logs, extra_topics, progress, compare_topic)
 
 
 def _reader_main(
