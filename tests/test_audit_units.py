@@ -86,6 +86,25 @@ def test_truncated_copies_read_back_like_the_mcap_reader(daemon_log: Path, tmp_p
             assert res.identical, res.text()
 
 
+def test_opening_from_the_summary_equals_the_full_pass(daemon_log: Path, tmp_path: Path) -> None:
+    full = McapLog.open(daemon_log)
+    quick = McapLog.open(daemon_log, full_pass=False)
+    assert quick.channels == full.channels and quick.schemas == full.schemas
+    assert quick.metadata == full.metadata
+    assert quick.report is not None and full.report is not None
+    assert quick.report.complete and quick.report.has_statistics
+    assert quick.report.messages == full.report.messages
+    assert quick.report.chunks == full.report.chunks
+    assert quick.report.bytes_recovered == full.report.bytes_recovered
+    # a file cut short has no summary: the full pass, which reports where it ends
+    data = daemon_log.read_bytes()
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(data[: len(data) - 100])
+    torn = McapLog.open(cut, full_pass=False)
+    assert torn.report is not None and not torn.report.complete and torn.report.error
+    assert torn.channels == full.channels and torn.metadata == full.metadata
+
+
 def test_not_mcap_and_missing(tmp_path: Path) -> None:
     text = tmp_path / "x.mcap"
     text.write_text("hello")

@@ -102,14 +102,55 @@ class McapLog:
     report: ReadReport | None = None
 
     @classmethod
-    def open(cls, path: str | os.PathLike[str]) -> McapLog:
+    def open(cls, path: str | os.PathLike[str], *, full_pass: bool = True) -> McapLog:
+        """Open ``path``: its schemas, channels and metadata.
+
+        full_pass: learn them from one pass over every record (messages skipped
+            unparsed), which also fills :attr:`report` (complete, torn records, counts);
+            False: from the summary section through mcap's own seeking reader when the
+            file was closed cleanly (milliseconds instead of a pass over the whole file,
+            for a caller that reads the messages next, which fills :attr:`report`
+            anew), and the full pass otherwise.
+        """
         p = Path(path)
         check_is_mcap(p)
         log = cls(p)
-        # one pass over the records, messages skipped unparsed: channels and metadata
+        if not full_pass and log._read_summary():
+            return log
         for _ in log.messages(topics=()):
             pass
         return log
+
+    def _read_summary(self) -> bool:
+        """Schemas, channels and metadata from the summary section; False (and nothing
+        changed) if the file has none or it does not read back."""
+        from mcap.reader import SeekingReader
+
+        try:
+            with open(self.path, "rb") as fh:
+                reader = SeekingReader(fh, record_size_limit=None)
+                summary = reader.get_summary()
+                if summary is None or summary.statistics is None:
+                    return False
+                metadata = {md.name: dict(md.metadata) for md in reader.iter_metadata()}
+        except Exception:  # a torn file's tail is arbitrary bytes (mcap's
+            # reader raises McapError, EOFError, OverflowError, ... on them): the full pass
+            # reads such a file record by record and reports where it ends
+            return False
+        self.schemas.update(summary.schemas)
+        self.channels.update(summary.channels)
+        self.metadata.update(metadata)
+        size = _file_size(self.path)
+        self.report = ReadReport(
+            str(self.path),
+            size,
+            complete=True,
+            has_statistics=True,
+            bytes_recovered=size - len(MCAP_MAGIC),  # as the pass: up to the closing magic
+            messages=summary.statistics.message_count,
+            chunks=summary.statistics.chunk_count,
+        )
+        return True
 
     # -- topics -------------------------------------------------------------------------
 

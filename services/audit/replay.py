@@ -989,8 +989,9 @@ def replay_log(
     order); see the module docstring. ``reader_process``: read the log in a second
     process (None: where one can be forked; see :func:`replay_ticks`). Raises
     :class:`AuditError` for a user mistake."""
-    log = McapLog.open(log_path)
-    more = [McapLog.open(p) for p in continued]
+    opened = time.perf_counter()  # the replay's time includes opening the files
+    log = McapLog.open(log_path, full_pass=False)
+    more = [McapLog.open(p, full_pass=False) for p in continued]
     recorded = recorded_config(log)
     for other_log in more:
         md = other_log.posd_metadata()
@@ -1060,7 +1061,6 @@ def replay_log(
     ticks = 0
     first_tick = 0
     first_t = last_t = None
-    started = time.perf_counter()
     completed = False
     # the recorded states stay with the tick source, which compares them
     tick_source = _tick_source(logs, extra, bar, reader_process, compare_topic=STATE_TOPIC)
@@ -1112,7 +1112,7 @@ def replay_log(
             bar.finish(completed)
         if writer is not None:
             writer.close()
-    wall_seconds = time.perf_counter() - started
+    wall_seconds = time.perf_counter() - opened
     dev = compared.deviation
     if dev.ticks_compared:
         dev.rms_position_m = math.sqrt(compared.sum_sq_position / dev.ticks_compared)
