@@ -289,6 +289,23 @@ def self_reported_sigma(output: Any) -> dict[str, float]:
     return out
 
 
+def state_sigma(state: dict[str, Any] | None) -> dict[str, float]:
+    """:func:`self_reported_sigma` from a decoded ``/estimate/state`` (its
+    ``pose_covariance``: x, y, heading, row-major; ``covariance_diagonal``)."""
+    if not state:
+        return {}
+    out: dict[str, float] = {}
+    pose = state.get("pose_covariance") or []
+    if len(pose) == 9:
+        block = np.array([[pose[0], pose[1]], [pose[3], pose[4]]], dtype=np.float64)
+        out["heading_deg"] = math.degrees(math.sqrt(max(float(pose[8]), 0.0)))
+        out["position_m"] = math.sqrt(max(float(np.linalg.eigvalsh(block).max()), 0.0))
+    variance = (state.get("covariance_diagonal") or {}).get("gyro_bias_residual_rps")
+    if variance is not None:
+        out["yaw_rate_bias_deg_s"] = math.degrees(math.sqrt(max(float(variance), 0.0)))
+    return out
+
+
 def run_estimator(
     estimator: Any, drive: Drive
 ) -> tuple[Track, dict[str, float], float, dict[str, float]]:
@@ -1055,6 +1072,9 @@ def evaluate_daemon(
             "yaw_rate_bias_error_deg_s": bias_error is not None
             and abs(bias_error) <= TARGETS["yaw_rate_bias_tolerance_deg_s"],
         }
+        sigma = state_sigma(run.final_state)
+        if sigma:
+            model["self_reported_sigma"] = sigma
     return {
         "mode": "lockstep (as fast as possible)" if lockstep_run else "real time",
         "mcap": None if mcap is None else str(mcap),
@@ -1135,6 +1155,14 @@ def print_daemon_report(report: dict[str, Any], out: Any = None) -> None:
         for key, met in targets["met"].items():
             verdict = "MET" if met else "MISSED"
             say(f"  target {key:<26s} measured {targets['measured'][key]!s:<24s} {verdict}")
+        sigma = report["estimators"].get("error_model", {}).get("self_reported_sigma")
+        if sigma:
+            say(
+                "  the filter's own 1-sigma at the end (its last /estimate/state): heading "
+                f"{sigma.get('heading_deg', math.nan):.2f} deg, position "
+                f"{sigma.get('position_m', math.nan):.2f} m, yaw-rate bias "
+                f"{sigma.get('yaw_rate_bias_deg_s', math.nan):.3f} deg/s"
+            )
     check = report["replay_check"]
     if check:
         worst = max(

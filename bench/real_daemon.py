@@ -73,6 +73,8 @@ class DaemonRun:
     topics: set[str]
     start_text: str = ""
     start: Pose2D | None = None
+    final_state: dict[str, Any] | None = None
+    """the last /estimate/state, decoded"""
     """/estimate/start: the pose the estimators started from (heading via the quaternion)"""
     message_counts: dict[str, int] = field(default_factory=dict)
     complete: bool = False
@@ -230,6 +232,7 @@ def read_run(path: str | Path) -> DaemonRun:
         topics=set(channels.values()),
         start_text=start_text,
         start=None if not start_raw else Pose2D(start_raw[0][0] - offset, *start_raw[0][1:]),
+        final_state=states[-1],
         message_counts=counts,
         complete=complete,
     )
