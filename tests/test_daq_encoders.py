@@ -124,14 +124,18 @@ def test_encoder_bytes_equal_the_generic_encoder(schema: str) -> None:
     check()
 
 
-@pytest.mark.parametrize("schema", SCHEMAS)
+COMPILED_SCHEMAS = [name for name in SCHEMAS if m.encoder_for(name).fields is not None]
+"""the schemas with a compiled encoder (the others use the generic one: lists and maps of
+floats, see daq.messages.encoder_for)"""
+
+
+@pytest.mark.parametrize("schema", COMPILED_SCHEMAS)
 def test_builder_shaped_messages_take_the_specialised_path(schema: str) -> None:
     """A well-formed message (what the builders make) is encoded by the compiled template,
     not by the fallback: counted through the generic encoder it must not reach."""
     enc = m.encoder_for(schema)
-    if enc.fields is None:
-        pytest.skip("this schema uses the generic encoder (lists and maps of floats)")
     spec = enc.fields
+    assert spec is not None
 
     def sample(node: Any) -> Any:
         if isinstance(node, tuple) and node[0] == "obj":
