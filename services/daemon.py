@@ -817,10 +817,11 @@ class Daemon:
             log.warning("cannot read the backend's counters: %s", exc)
             return
         previous, self._bus_stats = self._bus_stats, dict(stats)
+        traffic = getattr(self._backend, "traffic_counters", frozenset())
         grown = {
             k: stats[k] - previous.get(k, 0)
             for k in BUS_FAULT_COUNTERS
-            if k in stats and stats[k] > previous.get(k, 0)
+            if k in stats and k not in traffic and stats[k] > previous.get(k, 0)
         }
         if grown:
             self.bus_faults += sum(grown.values())

@@ -645,3 +645,12 @@ def test_heartbeat_timeout_option() -> None:
         assert "no MCU_STATUS heartbeat" in snap[Role.ACCEL_X].detail
     finally:
         r.close()
+
+
+def test_other_nodes_frames_are_traffic_only_on_a_shared_bus() -> None:
+    """On a bus of posd's own an unknown ID is a fault; on a vehicle's shared bus it and
+    an unconfigured DBC message are normal traffic (counted, not bus faults)."""
+    own = CanBackend(parse_hal_config(mcu_hal_table()))
+    shared = CanBackend(parse_hal_config(mcu_hal_table(shared_bus=True)))
+    assert own.traffic_counters == frozenset()
+    assert shared.traffic_counters == frozenset({"unknown_id", "unmapped"})

@@ -27,6 +27,8 @@ import pytest
 from bench import real, real_daemon
 from bench.comma2k19 import data_dir, load_drive, load_ground_truth
 from bench.trajectory_metrics import Track
+from hal.can.dbc import load_dbc
+from services.audit.mcap_read import McapLog, decode
 from services.truth import TruthFileError, TruthTrack, load_ecef_csv
 
 DATA = data_dir()
@@ -205,6 +207,12 @@ def test_realtime_replay_logs_truth_on_the_log_clock(tmp_path: Path) -> None:
     d = np.hypot(x[:, None] - truth.east_m[None, :60], y[:, None] - truth.north_m[None, :60])
     assert np.max(np.min(d, axis=1)) < 0.5
     assert summary.missed <= 5
+    # a car's bus (shared_bus = true): the other ECUs' frames are logged, not faults
+    known = {msg.frame_id for msg in load_dbc(str(DATA / "toyota_2017.dbc")).messages}
+    frames = McapLog.open(path).messages(["/raw/can"])
+    ids = {decode(payload)["arbitration_id"] for _t, _lt, _pt, payload in frames}
+    assert ids - known, "the log has frames of IDs outside the DBC"
+    assert summary.bus_faults == 0
 
 
 def test_bench_daemon_path_reproduces_offline_within_tolerance() -> None:

@@ -131,6 +131,8 @@ STAT_NAMES: tuple[str, ...] = (
     "reconnects",
     "reconnect_failures",
 )
+_OWN_BUS_TRAFFIC: frozenset[str] = frozenset()
+_SHARED_BUS_TRAFFIC: frozenset[str] = frozenset({"unmapped", "unknown_id"})
 """The names :meth:`CanBackend.stats` always reports (all start at 0)."""
 
 
@@ -239,6 +241,13 @@ class CanOptions(BaseModel):
     )
     log_interval_s: float = Field(
         default=10.0, ge=0.0, description="repeat warnings at most this often"
+    )
+    shared_bus: bool = Field(
+        default=False,
+        description="the bus also carries other nodes' traffic (a vehicle's bus): frames "
+        "not in the DBC or not configured are counted (unknown_id, unmapped) but are "
+        "normal traffic, not bus faults; False: a bus of posd's own (the robot's MCU), "
+        "where such a frame means a wrong DBC, a wrong ID or a bad node",
     )
 
     @field_validator("interface")
@@ -918,7 +927,8 @@ class CanBackend(Backend):
             decoded = self._decoder.decode(msg)
         except FrameError as exc:
             self._bump(exc.condition)
-            if exc.condition != "unmapped":
+            # an unmapped frame is logged in /raw/can and counted, never warned about
+            if exc.condition != "unmapped" and exc.condition not in self.traffic_counters:
                 self._note_fault(str(exc), exc.condition)
             return
         if decoded.frame_id == self._heartbeat_id:
@@ -1103,6 +1113,13 @@ class CanBackend(Backend):
             return RawReading(entry.values[signal], entry.t_ns)
 
     # -- daemon API ------------------------------------------------------------------
+
+    @property
+    def traffic_counters(self) -> frozenset[str]:
+        """The :meth:`stats` counters that count other nodes' normal traffic rather than
+        faults: none on a bus of posd's own; ``unknown_id`` and ``unmapped`` on a shared
+        bus (``shared_bus``), where most frames are other ECUs' business."""
+        return _SHARED_BUS_TRAFFIC if self.options.shared_bus else _OWN_BUS_TRAFFIC
 
     def stats(self) -> dict[str, int]:
         """Counters of every frame-level and bus event since construction (see
