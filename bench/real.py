@@ -289,6 +289,30 @@ def self_reported_sigma(output: Any) -> dict[str, float]:
     return out
 
 
+def check_targets(model: dict[str, Any] | None, implied_bias: float) -> dict[str, Any]:
+    """The issue's targets (:data:`TARGETS`) with the error model's ``measured`` values
+    and whether each was ``met`` (both None without an error model)."""
+    check: dict[str, Any] = dict(TARGETS)
+    if model is None:
+        check["measured"] = check["met"] = None
+        return check
+    bias = _yaw_rate_bias_deg_s(model["sensor_errors"])
+    bias_error = None if bias is None else bias - implied_bias
+    check["measured"] = {
+        "end_error_pct": model["end_error_pct"],
+        "heading_error_deg": model["heading_error_deg"],
+        "yaw_rate_bias_error_deg_s": bias_error,
+    }
+    check["met"] = {
+        "end_error_pct": model["end_error_pct"] <= TARGETS["error_model_end_error_pct_max"],
+        "heading_error_deg": abs(model["heading_error_deg"])
+        <= TARGETS["error_model_abs_heading_error_deg_max"],
+        "yaw_rate_bias_error_deg_s": bias_error is not None
+        and abs(bias_error) <= TARGETS["yaw_rate_bias_tolerance_deg_s"],
+    }
+    return check
+
+
 def state_sigma(state: dict[str, Any] | None) -> dict[str, float]:
     """:func:`self_reported_sigma` from a decoded ``/estimate/state`` (its
     ``pose_covariance``: x, y, heading, row-major; ``covariance_diagonal``)."""
@@ -508,26 +532,7 @@ def evaluate(drive: Drive, diagnostics: bool = True, sensitivity: bool = True) -
         if sigma:
             results[name]["self_reported_sigma"] = sigma
 
-    target_check: dict[str, Any] = dict(TARGETS)
-    model = results.get("error_model")
-    if model is not None:
-        bias_estimate = _yaw_rate_bias_deg_s(model["sensor_errors"])
-        bias_error = None if bias_estimate is None else bias_estimate - implied_bias
-        target_check["measured"] = {
-            "end_error_pct": model["end_error_pct"],
-            "heading_error_deg": model["heading_error_deg"],
-            "yaw_rate_bias_error_deg_s": bias_error,
-        }
-        target_check["met"] = {
-            "end_error_pct": model["end_error_pct"] <= TARGETS["error_model_end_error_pct_max"],
-            "heading_error_deg": abs(model["heading_error_deg"])
-            <= TARGETS["error_model_abs_heading_error_deg_max"],
-            "yaw_rate_bias_error_deg_s": bias_error is not None
-            and abs(bias_error) <= TARGETS["yaw_rate_bias_tolerance_deg_s"],
-        }
-    else:
-        target_check["measured"] = None
-        target_check["met"] = None
+    target_check = check_targets(results.get("error_model"), implied_bias)
 
     return {
         "distance_m": distance,
@@ -1055,26 +1060,11 @@ def evaluate_daemon(
                 item["within_start_row_spread"] = in_spread
             item["checked"] = name in AGREEMENT_CHECKED
             agreement[name] = item
-    target_check: dict[str, Any] = dict(TARGETS)
     model = results.get("error_model")
-    if model is not None:
-        bias = _yaw_rate_bias_deg_s(model["sensor_errors"])
-        bias_error = None if bias is None else bias - implied_bias
-        target_check["measured"] = {
-            "end_error_pct": model["end_error_pct"],
-            "heading_error_deg": model["heading_error_deg"],
-            "yaw_rate_bias_error_deg_s": bias_error,
-        }
-        target_check["met"] = {
-            "end_error_pct": model["end_error_pct"] <= TARGETS["error_model_end_error_pct_max"],
-            "heading_error_deg": abs(model["heading_error_deg"])
-            <= TARGETS["error_model_abs_heading_error_deg_max"],
-            "yaw_rate_bias_error_deg_s": bias_error is not None
-            and abs(bias_error) <= TARGETS["yaw_rate_bias_tolerance_deg_s"],
-        }
-        sigma = state_sigma(run.final_state)
-        if sigma:
-            model["self_reported_sigma"] = sigma
+    target_check = check_targets(model, implied_bias)
+    sigma = state_sigma(run.final_state)
+    if model is not None and sigma:
+        model["self_reported_sigma"] = sigma
     return {
         "mode": "lockstep (as fast as possible)" if lockstep_run else "real time",
         "mcap": None if mcap is None else str(mcap),
