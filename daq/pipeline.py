@@ -342,27 +342,8 @@ class Pipeline:
             self._process_snapshot(tick, snapshot, t_ns, t_ns + off, records)
         if self._all_records:
             process_ns = perf_counter_ns() - started
-            records.append(
-                (
-                    "/daq/timing",
-                    tick.wake_ns + off,
-                    {
-                        "tick": tick.index,
-                        "deadline_ns": tick.deadline_ns,
-                        "wake_ns": tick.wake_ns,
-                        "lateness_ns": tick.lateness_ns,
-                        "late": tick.late,
-                        "missed_slots": list(tick.missed_slots),
-                        "late_total": timing.late_total,
-                        "missed_total": timing.missed_total,
-                        "overruns_total": timing.overruns_total,
-                        "hal_read_ns": timing.hal_read_ns,
-                        "process_ns": process_ns,
-                        "queue_depth": timing.queue_depth,
-                        "dropped_total": timing.dropped_total,
-                    },
-                )
-            )
+            message = timing_message(tick, timing, process_ns)
+            records.append(("/daq/timing", tick.wake_ns + off, message))
         return records
 
     def _slot(self, role: Role) -> _RoleSlot:
@@ -857,6 +838,26 @@ def _finite_list(values: Iterable[Any]) -> list[float | None]:
 _isfinite = math.isfinite
 _pose = m.stamped_pose_in_frame
 _sin, _cos = math.sin, math.cos
+
+
+def timing_message(tick: Tick, timing: TickTiming, process_ns: int) -> dict[str, Any]:
+    """The ``/daq/timing`` message of a tick (``process_ns``: the pipeline's own time on
+    it, 0 when no pipeline ran)."""
+    return {
+        "tick": tick.index,
+        "deadline_ns": tick.deadline_ns,
+        "wake_ns": tick.wake_ns,
+        "lateness_ns": tick.lateness_ns,
+        "late": tick.late,
+        "missed_slots": list(tick.missed_slots),
+        "late_total": timing.late_total,
+        "missed_total": timing.missed_total,
+        "overruns_total": timing.overruns_total,
+        "hal_read_ns": timing.hal_read_ns,
+        "process_ns": process_ns,
+        "queue_depth": timing.queue_depth,
+        "dropped_total": timing.dropped_total,
+    }
 
 
 def _finite(value: float) -> float:

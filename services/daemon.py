@@ -41,6 +41,7 @@ from daq.pipeline import (
     TickTiming,
     encoder_for_topic,
     raw_topic,
+    timing_message,
 )
 from daq.sampler import LatenessHistogram, RealtimeTicker, ReplayTicker, Tick, uniform_times
 from fusion.types import Pose2D, VehicleGeometry
@@ -750,7 +751,7 @@ class Daemon:
                     records.append(
                         ("/diagnostics", wall_t, m.log_record(wall_t, level, text, name))
                     )
-                records.append(("/daq/timing", tick.wake_ns + off, _timing_dict(tick, timing)))
+                records.append(("/daq/timing", tick.wake_ns + off, timing_message(tick, timing, 0)))
             else:
                 while self._diag_inbox:
                     level, text, name = self._diag_inbox.popleft()
@@ -930,19 +931,3 @@ def _test_stall_from_env() -> tuple[int, float]:
         raise ConfigFileError(f"{TEST_STALL_ENV}={text!r}: expected READ:SECONDS") from None
 
 
-def _timing_dict(tick: Tick, timing: TickTiming) -> dict[str, Any]:
-    return {
-        "tick": tick.index,
-        "deadline_ns": tick.deadline_ns,
-        "wake_ns": tick.wake_ns,
-        "lateness_ns": tick.lateness_ns,
-        "late": tick.late,
-        "missed_slots": list(tick.missed_slots),
-        "late_total": timing.late_total,
-        "missed_total": timing.missed_total,
-        "overruns_total": timing.overruns_total,
-        "hal_read_ns": timing.hal_read_ns,
-        "process_ns": 0,
-        "queue_depth": timing.queue_depth,
-        "dropped_total": timing.dropped_total,
-    }
