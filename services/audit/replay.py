@@ -905,6 +905,11 @@ class ReplayResult:
             )
         if not self.file_complete:
             lines.append("  note          the log was not closed (crash?): replayed what it holds")
+        if self.out is None:
+            lines.append(
+                "  note          no output file: the baselines were not re-run (they feed only "
+                "/baseline/*/pose; --out writes them)"
+            )
         verdict = (
             "bit-identical"
             if self.identical
