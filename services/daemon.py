@@ -58,28 +58,6 @@ from services.truth import TruthFileError, TruthTrack, load_truth
 
 log = logging.getLogger("posd")
 
-BUS_FAULT_COUNTERS = (
-    "unknown_id",
-    "unmapped",
-    "wrong_dlc",
-    "decode_error",
-    "remote_frame",
-    "malformed_line",
-    "error_frames",
-    "bus_off",
-    "sequence_gaps",
-    "frames_lost",
-    "duplicate_seq",
-    "frames_dropped",
-    "pending_overflow",
-    "listener_errors",
-    "bus_exceptions",
-    "reconnects",
-    "reconnect_failures",
-)
-"""counters of a backend's ``stats()`` (the CAN bridge's) that mean a bus fault; their
-increase over each second is reported in /diagnostics"""
-
 INLINE_BACKENDS = frozenset({"virtual"})
 """backends that never block (a simulator: no device I/O); with ``daq.hal_thread =
 "auto"`` their read runs on the sampling path itself, saving the thread hand-off"""
@@ -818,11 +796,10 @@ class Daemon:
             log.warning("cannot read the backend's counters: %s", exc)
             return
         previous, self._bus_stats = self._bus_stats, dict(stats)
-        traffic = getattr(self._backend, "traffic_counters", frozenset())
         grown = {
             k: stats[k] - previous.get(k, 0)
-            for k in BUS_FAULT_COUNTERS
-            if k in stats and k not in traffic and stats[k] > previous.get(k, 0)
+            for k in getattr(self._backend, "fault_counters", ())
+            if k in stats and stats[k] > previous.get(k, 0)
         }
         if grown:
             self.bus_faults += sum(grown.values())

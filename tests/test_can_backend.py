@@ -652,5 +652,6 @@ def test_other_nodes_frames_are_traffic_only_on_a_shared_bus() -> None:
     an unconfigured DBC message are normal traffic (counted, not bus faults)."""
     own = CanBackend(parse_hal_config(mcu_hal_table()))
     shared = CanBackend(parse_hal_config(mcu_hal_table(shared_bus=True)))
-    assert own.traffic_counters == frozenset()
-    assert shared.traffic_counters == frozenset({"unknown_id", "unmapped"})
+    assert {"unknown_id", "unmapped", "wrong_dlc"} <= set(own.fault_counters)
+    assert set(own.fault_counters) - set(shared.fault_counters) == {"unknown_id", "unmapped"}
+    assert "wrong_dlc" in shared.fault_counters

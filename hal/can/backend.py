@@ -131,9 +131,20 @@ STAT_NAMES: tuple[str, ...] = (
     "reconnects",
     "reconnect_failures",
 )
-_OWN_BUS_TRAFFIC: frozenset[str] = frozenset()
-_SHARED_BUS_TRAFFIC: frozenset[str] = frozenset({"unmapped", "unknown_id"})
 """The names :meth:`CanBackend.stats` always reports (all start at 0)."""
+_NOT_FAULTS = (
+    "frames_received",
+    "frames_decoded",
+    "mcu_clock_rebase",
+    "heartbeats",
+    "updates_dropped",  # the drain_updates() buffer of a test or tool, not the bus
+)
+FAULT_COUNTERS: tuple[str, ...] = tuple(
+    name for name in STAT_NAMES if name not in _NOT_FAULTS
+)
+"""the :data:`STAT_NAMES` that mean a bus fault on a bus of posd's own"""
+_SHARED_BUS_TRAFFIC: frozenset[str] = frozenset({"unmapped", "unknown_id"})
+"""the fault counters that count other nodes' normal traffic on a shared bus"""
 
 
 class CanMessageOptions(BaseModel):
@@ -928,7 +939,7 @@ class CanBackend(Backend):
         except FrameError as exc:
             self._bump(exc.condition)
             # an unmapped frame is logged in /raw/can and counted, never warned about
-            if exc.condition != "unmapped" and exc.condition not in self.traffic_counters:
+            if exc.condition != "unmapped" and exc.condition in self.fault_counters:
                 self._note_fault(str(exc), exc.condition)
             return
         if decoded.frame_id == self._heartbeat_id:
@@ -1115,11 +1126,14 @@ class CanBackend(Backend):
     # -- daemon API ------------------------------------------------------------------
 
     @property
-    def traffic_counters(self) -> frozenset[str]:
-        """The :meth:`stats` counters that count other nodes' normal traffic rather than
-        faults: none on a bus of posd's own; ``unknown_id`` and ``unmapped`` on a shared
-        bus (``shared_bus``), where most frames are other ECUs' business."""
-        return _SHARED_BUS_TRAFFIC if self.options.shared_bus else _OWN_BUS_TRAFFIC
+    def fault_counters(self) -> tuple[str, ...]:
+        """The :meth:`stats` counters that mean a bus fault (the daemon reports their
+        increase every second): :data:`FAULT_COUNTERS`, less ``unknown_id`` and
+        ``unmapped`` on a shared bus (``shared_bus``), where such frames are other ECUs'
+        normal traffic."""
+        if not self.options.shared_bus:
+            return FAULT_COUNTERS
+        return tuple(name for name in FAULT_COUNTERS if name not in _SHARED_BUS_TRAFFIC)
 
     def stats(self) -> dict[str, int]:
         """Counters of every frame-level and bus event since construction (see
