@@ -35,6 +35,7 @@ from typing import TYPE_CHECKING, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
+from fusion.types import VehicleGeometry
 from hal.config import HalConfig
 from services.emulators import EmulatorConfig
 from services.truth import TruthConfig
@@ -74,6 +75,28 @@ class VehicleConfig(BaseModel):
     accel_lever_arm_m: float | None = Field(
         default=None, description="accelerometer x in the body frame, m (default: wheelbase)"
     )
+
+    def geometry(self) -> VehicleGeometry:
+        """The estimators' :class:`fusion.types.VehicleGeometry` of this table."""
+        lever = self.wheelbase_m if self.accel_lever_arm_m is None else self.accel_lever_arm_m
+        return VehicleGeometry(
+            wheelbase_m=self.wheelbase_m, track_m=self.track_m, accel_lever_arm_m=lever
+        )
+
+
+def nominal_geometry(backend: object) -> VehicleGeometry | None:
+    """A backend's own nominal geometry (its ``nominal_geometry()``, or that of its
+    ``params``: the virtual robot's SimulatorParams), None if it has none: what the
+    estimators assume when the config has no ``[vehicle]`` table."""
+    nominal = getattr(backend, "nominal_geometry", None)
+    params = getattr(backend, "params", None)
+    if not callable(nominal) and params is not None:
+        nominal = getattr(params, "nominal_geometry", None)
+    if callable(nominal):
+        geometry = nominal()
+        if isinstance(geometry, VehicleGeometry):
+            return geometry
+    return None
 
 
 class StartConfig(BaseModel):

@@ -51,7 +51,13 @@ from hal.errors import BackendClosedError, DeviceLostError, HalError
 from hal.errors import ConfigError as HalConfigError
 from hal.registry import create_backend
 from hal.types import ChannelKind, Role, Snapshot
-from services.config import ConfigFileError, PosdConfig, effective_document, to_toml
+from services.config import (
+    ConfigFileError,
+    PosdConfig,
+    effective_document,
+    nominal_geometry,
+    to_toml,
+)
 from services.emulators import Companion
 from services.sd_notify import Notifier
 from services.truth import TruthFileError, TruthTrack, load_truth
@@ -210,23 +216,10 @@ class Daemon:
     def _geometry(self, backend: Backend) -> VehicleGeometry:
         vehicle = self.config.vehicle
         if vehicle is not None:
-            return VehicleGeometry(
-                wheelbase_m=vehicle.wheelbase_m,
-                track_m=vehicle.track_m,
-                accel_lever_arm_m=(
-                    vehicle.wheelbase_m
-                    if vehicle.accel_lever_arm_m is None
-                    else vehicle.accel_lever_arm_m
-                ),
-            )
-        nominal = getattr(backend, "nominal_geometry", None)
-        params = getattr(backend, "params", None)  # the virtual robot's SimulatorParams
-        if not callable(nominal) and params is not None:
-            nominal = getattr(params, "nominal_geometry", None)
-        if callable(nominal):
-            geometry = nominal()
-            if isinstance(geometry, VehicleGeometry):
-                return geometry
+            return vehicle.geometry()
+        geometry = nominal_geometry(backend)
+        if geometry is not None:
+            return geometry
         raise ConfigFileError(
             f"vehicle: missing [vehicle] table (wheelbase_m, track_m): backend "
             f"{self.config.hal.backend!r} has no nominal geometry"

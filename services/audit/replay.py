@@ -109,35 +109,22 @@ def wall_clock(log: McapLog) -> WallClock:
 def vehicle_geometry(config: Any, recorded: Any) -> VehicleGeometry:
     """``[vehicle]`` of the replay config, else of the recorded one, else the recorded
     backend's nominal geometry (as :meth:`services.daemon.Daemon._geometry`)."""
-    for cfg in (config, recorded):
-        vehicle = cfg.vehicle
-        if vehicle is not None:
-            return VehicleGeometry(
-                wheelbase_m=vehicle.wheelbase_m,
-                track_m=vehicle.track_m,
-                accel_lever_arm_m=(
-                    vehicle.wheelbase_m
-                    if vehicle.accel_lever_arm_m is None
-                    else vehicle.accel_lever_arm_m
-                ),
-            )
     from hal.errors import HalError
     from hal.registry import create_backend
+    from services.config import nominal_geometry
 
+    for cfg in (config, recorded):
+        if cfg.vehicle is not None:
+            return cfg.vehicle.geometry()
     try:
         backend = create_backend(recorded.hal)  # validates options, opens nothing
     except HalError as exc:
         raise AuditError(
             f"cannot get the vehicle geometry of the recorded backend: {exc}"
         ) from None
-    nominal = getattr(backend, "nominal_geometry", None)
-    params = getattr(backend, "params", None)
-    if not callable(nominal) and params is not None:
-        nominal = getattr(params, "nominal_geometry", None)
-    if callable(nominal):
-        geometry = nominal()
-        if isinstance(geometry, VehicleGeometry):
-            return geometry
+    geometry = nominal_geometry(backend)
+    if geometry is not None:
+        return geometry
     raise AuditError(
         f"no [vehicle] table in the config and backend {recorded.hal.backend!r} has no "
         "nominal geometry"
