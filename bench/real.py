@@ -266,27 +266,18 @@ def _yaw_rate_bias_deg_s(errors: dict[str, float]) -> float | None:
 
 
 def self_reported_sigma(output: Any) -> dict[str, float]:
-    """The filter's own final 1-sigma (from its covariance): heading (deg), position
-    (m, the larger axis of the x/y ellipse) and yaw-rate bias (deg/s); {} for an
-    estimator without a covariance."""
-    P = getattr(output, "covariance", None)
+    """The filter's own final 1-sigma (:func:`state_sigma` of its covariance): heading
+    (deg), position (m, the larger axis of the x/y ellipse) and yaw-rate bias (deg/s);
+    {} for an estimator without a covariance."""
     names = getattr(output, "state_names", None)
-    if P is None or names is None:
+    if getattr(output, "covariance", None) is None or names is None:
         return {}
-    index = {str(n): i for i, n in enumerate(names)}
-    P = np.asarray(P)
-    out: dict[str, float] = {}
-    if "gyro_heading_error_rad" in index:
-        i = index["gyro_heading_error_rad"]
-        out["heading_deg"] = math.degrees(math.sqrt(max(float(P[i, i]), 0.0)))
-    if "gyro_bias_residual_rps" in index:
-        i = index["gyro_bias_residual_rps"]
-        out["yaw_rate_bias_deg_s"] = math.degrees(math.sqrt(max(float(P[i, i]), 0.0)))
-    if "odometry_x_error_m" in index and "odometry_y_error_m" in index:
-        ix, iy = index["odometry_x_error_m"], index["odometry_y_error_m"]
-        block = P[np.ix_([ix, iy], [ix, iy])]
-        out["position_m"] = math.sqrt(max(float(np.linalg.eigvalsh(block).max()), 0.0))
-    return out
+    return state_sigma(
+        {
+            "pose_covariance": list(output.pose_covariance),
+            "covariance_diagonal": dict(zip(names, output.covariance_diagonal, strict=True)),
+        }
+    )
 
 
 def check_targets(model: dict[str, Any] | None, implied_bias: float) -> dict[str, Any]:
@@ -569,6 +560,16 @@ def evaluate(drive: Drive, diagnostics: bool = True, sensitivity: bool = True) -
     }
 
 
+def _sigma_line(sigma: dict[str, float], source: str) -> str:
+    """The report line of a :func:`state_sigma` result."""
+    return (
+        f"  the filter's own 1-sigma at the end{source}: heading "
+        f"{sigma.get('heading_deg', math.nan):.2f} deg, position "
+        f"{sigma.get('position_m', math.nan):.2f} m, yaw-rate bias "
+        f"{sigma.get('yaw_rate_bias_deg_s', math.nan):.3f} deg/s"
+    )
+
+
 def _row(name: str, m: dict[str, Any], extra: str = "") -> str:
     return (
         f"  {name:<34s} {m['end_error_m']:9.2f} {m['end_error_pct']:8.2f} "
@@ -622,12 +623,9 @@ def print_report(report: dict[str, Any], out: Any = None) -> None:
         sigma = report["estimators"].get("error_model", {}).get("self_reported_sigma")
         if sigma:
             say(
-                "  the filter's own 1-sigma at the end: heading "
-                f"{sigma.get('heading_deg', math.nan):.2f} deg, position "
-                f"{sigma.get('position_m', math.nan):.2f} m, yaw-rate bias "
-                f"{sigma.get('yaw_rate_bias_deg_s', math.nan):.3f} deg/s (the targets ask for "
-                f"{targets['error_model_abs_heading_error_deg_max']} deg and "
-                f"{targets['yaw_rate_bias_tolerance_deg_s']} deg/s)"
+                _sigma_line(sigma, "")
+                + f" (the targets ask for {targets['error_model_abs_heading_error_deg_max']} "
+                f"deg and {targets['yaw_rate_bias_tolerance_deg_s']} deg/s)"
             )
     diagnostics = report.get("diagnostics") or {}
     if diagnostics:
@@ -1147,12 +1145,7 @@ def print_daemon_report(report: dict[str, Any], out: Any = None) -> None:
             say(f"  target {key:<26s} measured {targets['measured'][key]!s:<24s} {verdict}")
         sigma = report["estimators"].get("error_model", {}).get("self_reported_sigma")
         if sigma:
-            say(
-                "  the filter's own 1-sigma at the end (its last /estimate/state): heading "
-                f"{sigma.get('heading_deg', math.nan):.2f} deg, position "
-                f"{sigma.get('position_m', math.nan):.2f} m, yaw-rate bias "
-                f"{sigma.get('yaw_rate_bias_deg_s', math.nan):.3f} deg/s"
-            )
+            say(_sigma_line(sigma, " (its last /estimate/state)"))
     check = report["replay_check"]
     if check:
         worst = max(
