@@ -513,18 +513,25 @@ def pose_in_frame(
     return stamped_pose_in_frame(sec, nsec, frame_id, x_m, y_m, theta_rad)
 
 
-def stamped_pose_in_frame(
-    sec: int, nsec: int, frame_id: str, x_m: float, y_m: float, theta_rad: float
-) -> dict[str, Any]:
-    """:func:`pose_in_frame` with the stamp split already (``divmod(wall_ns, 10**9)``;
-    one split serves all of a tick's poses)."""
-    # _num inlined for exact finite floats (this builder runs ~7 times a tick)
+def finite_planar(x_m: float, y_m: float, theta_rad: float) -> tuple[float, float, float]:
+    """A planar pose as finite Python floats (a non-finite value becomes 0.0, as
+    :func:`_num`): a float that is finite already passes with a type and an arithmetic
+    check, no call (the hot path: ~8 poses a tick)."""
     if not (type(x_m) is float and x_m - x_m == 0.0):
         x_m = _num(x_m)
     if not (type(y_m) is float and y_m - y_m == 0.0):
         y_m = _num(y_m)
     if not (type(theta_rad) is float and theta_rad - theta_rad == 0.0):
         theta_rad = _num(theta_rad)
+    return x_m, y_m, theta_rad
+
+
+def stamped_pose_in_frame(
+    sec: int, nsec: int, frame_id: str, x_m: float, y_m: float, theta_rad: float
+) -> dict[str, Any]:
+    """:func:`pose_in_frame` with the stamp split already (``divmod(wall_ns, 10**9)``;
+    one split serves all of a tick's poses)."""
+    x_m, y_m, theta_rad = finite_planar(x_m, y_m, theta_rad)
     half = 0.5 * theta_rad
     return {
         "timestamp": {"sec": sec, "nsec": nsec},
@@ -541,12 +548,14 @@ def frame_transform(
 ) -> dict[str, Any]:
     """``foxglove.FrameTransform`` placing ``child`` in ``parent``."""
     sec, nsec = divmod(wall_ns, 1_000_000_000)
-    if not (type(x_m) is float and x_m - x_m == 0.0):
-        x_m = _num(x_m)
-    if not (type(y_m) is float and y_m - y_m == 0.0):
-        y_m = _num(y_m)
-    if not (type(theta_rad) is float and theta_rad - theta_rad == 0.0):
-        theta_rad = _num(theta_rad)
+    return stamped_frame_transform(sec, nsec, parent, child, x_m, y_m, theta_rad)
+
+
+def stamped_frame_transform(
+    sec: int, nsec: int, parent: str, child: str, x_m: float, y_m: float, theta_rad: float
+) -> dict[str, Any]:
+    """:func:`frame_transform` with the stamp split already."""
+    x_m, y_m, theta_rad = finite_planar(x_m, y_m, theta_rad)
     half = 0.5 * theta_rad
     return {
         "timestamp": {"sec": sec, "nsec": nsec},

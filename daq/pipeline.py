@@ -640,42 +640,16 @@ class Pipeline:
             checked = {n: m.finite_or_none(v) for n, v in errors.items()}
             stats.sensor_errors = {k: v for k, v in checked.items() if v is not None}
             errors = {k: (v if v is not None else 0.0) for k, v in checked.items()}
-        # the pose as finite Python floats (non-finite: 0.0, as _finite), shared by
-        # /estimate/pose, /tf and /estimate/state
-        if not (type(x) is float and x - x == 0.0):
-            x = _finite(x)
-        if not (type(y) is float and y - y == 0.0):
-            y = _finite(y)
-        if not (type(theta) is float and theta - theta == 0.0):
-            theta = _finite(theta)
+        # the pose as finite Python floats, shared by /estimate/pose, /tf and
+        # /estimate/state
+        x, y, theta = m.finite_planar(x, y, theta)
         if full:
-            half = 0.5 * theta
-            qz, qw = _sin(half), _cos(half)
-            append(
-                (
-                    "/estimate/pose",
-                    wall_t,
-                    {
-                        "timestamp": {"sec": sec, "nsec": nsec},
-                        "frame_id": NAV_FRAME,
-                        "pose": {
-                            "position": {"x": x, "y": y, "z": 0.0},
-                            "orientation": {"x": 0.0, "y": 0.0, "z": qz, "w": qw},
-                        },
-                    },
-                )
-            )
+            append(("/estimate/pose", wall_t, _pose(sec, nsec, NAV_FRAME, x, y, theta)))
             append(
                 (
                     "/tf",
                     wall_t,
-                    {
-                        "timestamp": {"sec": sec, "nsec": nsec},
-                        "parent_frame_id": NAV_FRAME,
-                        "child_frame_id": BODY_FRAME,
-                        "translation": {"x": x, "y": y, "z": 0.0},
-                        "rotation": {"x": 0.0, "y": 0.0, "z": qz, "w": qw},
-                    },
+                    m.stamped_frame_transform(sec, nsec, NAV_FRAME, BODY_FRAME, x, y, theta),
                 )
             )
         # lists of Python floats: finite unless the sum is not (or overflowed)
@@ -837,7 +811,6 @@ def _finite_list(values: Iterable[Any]) -> list[float | None]:
 
 _isfinite = math.isfinite
 _pose = m.stamped_pose_in_frame
-_sin, _cos = math.sin, math.cos
 
 
 def timing_message(tick: Tick, timing: TickTiming, process_ns: int) -> dict[str, Any]:
