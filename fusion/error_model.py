@@ -48,7 +48,6 @@ FusionOutput) using :func:`fusion.kalman.predict` and :func:`fusion.kalman.updat
 from __future__ import annotations
 
 import math
-from dataclasses import replace
 from typing import Any, NamedTuple
 
 import numpy as np
@@ -477,28 +476,119 @@ _Q_INDEX = odometry_model.NOISE_INDEX + _Q_CONSTANT_INDEX
 assert len(set(_Q_INDEX)) == len(_Q_INDEX), "Q entries of the models must not overlap"
 _Q_SLIP_FLAT = np.array([i * S.SIZE + j for i, j in odometry_model.NOISE_INDEX])
 _Q_CONSTANT_FLAT = np.array([i * S.SIZE + j for i, j in _Q_CONSTANT_INDEX])
-_constant_noise_cache: dict[tuple[int, float], tuple[ErrorModelParams, Array]] = {}
 
 
-def _constant_noise(params: ErrorModelParams, dt: float) -> Array:
-    """The part of Q that depends only on the settings and dt (cached: the tick rate is
-    fixed, so this is computed once)."""
+class _ZeroVelocityRows(NamedTuple):
+    """The constant part of one zero-velocity update: which states it observes (V_A,
+    then B_G if the gyro was valid all period, then B_AX, B_AY if the accelerometer was),
+    its H (rows of the identity) and its diagonal R (read-only)."""
+
+    states: tuple[int, ...]
+    H: Array
+    R: Array
+
+
+class _TickConstants(NamedTuple):
+    """What a tick needs that depends only on the settings and dt (cached per
+    (settings, dt): the tick rate is fixed, so this is computed once)."""
+
+    params: ErrorModelParams
+    dt: float
+    noise: Array  # the constant part of Q (read-only)
+    densities: tuple[float, float]  # effective_densities(params, dt)
+    period_ticks: int  # ticks per update period
+    gyro_lead_s: float  # the gyro heading's delay less half a tick, s
+    accel_lead_s: float  # the accelerometer solution's delay less half a tick, s
+    eq12_R: Array  # R of Eq. 12 (read-only)
+    consider: NDArray[np.bool_] | None  # consider states of Eq. 11, the lateral aid, ZUPT
+    eq12_consider: NDArray[np.bool_]  # consider states of Eq. 12
+    zero_velocity: dict[tuple[bool, bool], _ZeroVelocityRows]  # (gyro, accel) rows
+
+
+_tick_constants_cache: dict[tuple[int, float], _TickConstants] = {}
+_last_tick_constants: list[_TickConstants] = []  # the last one used: no key to build
+
+
+def _tick_constants(params: ErrorModelParams, dt: float) -> _TickConstants:
+    """The cached :class:`_TickConstants` of these settings and dt."""
+    if _last_tick_constants:
+        last = _last_tick_constants[0]
+        if last.params is params and last.dt == dt:
+            return last
     key = (id(params), dt)
-    hit = _constant_noise_cache.get(key)
-    if hit is not None and hit[0] is params:
-        return hit[1]
-    gyro_density, accel_density = effective_densities(params, dt)
+    hit = _tick_constants_cache.get(key)
+    if hit is None or hit.params is not params:
+        hit = _make_tick_constants(params, dt)
+        if len(_tick_constants_cache) > 64:
+            _tick_constants_cache.clear()
+        _tick_constants_cache[key] = hit
+    _last_tick_constants[:] = [hit]
+    return hit
+
+
+def _read_only(a: Array) -> Array:
+    a.flags.writeable = False
+    return a
+
+
+def _make_tick_constants(params: ErrorModelParams, dt: float) -> _TickConstants:
+    densities = effective_densities(params, dt)
+    gyro_density, accel_density = densities
     Q = np.zeros((S.SIZE, S.SIZE))
     Q.ravel()[_Q_CONSTANT_FLAT] = (
         odometry_model.calibration_noise_entries(dt, params.wheel_scale_rw, params.track_rw_m)
         + gyro_model.noise_entries(dt, gyro_density, params.gyro_bias_rw, params.gyro_scale_rw)
         + accel_model.noise_entries(dt, accel_density, params.accel_bias_rw)
     )
-    Q.flags.writeable = False
-    if len(_constant_noise_cache) > 64:
-        _constant_noise_cache.clear()
-    _constant_noise_cache[key] = (params, Q)
-    return Q
+    period_ticks = max(1, round(params.update_period_s / dt))
+    r_eq12 = params.position_noise_floor_m**2 + params.wheel_resolution_m**2 / 6.0
+    zero_velocity = {
+        (gyro_rows, accel_rows): _zero_velocity_rows(
+            params, densities, period_ticks * dt, gyro_rows, accel_rows
+        )
+        for gyro_rows in (True, False)
+        for accel_rows in (True, False)
+    }
+    return _TickConstants(
+        params,
+        dt,
+        _read_only(Q),
+        densities,
+        period_ticks,
+        params.gyro_delay_s - 0.5 * dt,
+        params.accel_delay_s - 0.5 * dt,
+        _read_only(_EYE2 * r_eq12),
+        _CONSIDER_GYRO_SCALE if params.consider_gyro_scale else None,
+        _CONSIDER_IN_EQ12_HEADING
+        if params.accelerometer_corrects_odometry
+        else _CONSIDER_IN_EQ12_ODOMETRY,
+        zero_velocity,
+    )
+
+
+def _zero_velocity_rows(
+    params: ErrorModelParams,
+    densities: tuple[float, float],
+    period_s: float,
+    gyro_rows: bool,
+    accel_rows: bool,
+) -> _ZeroVelocityRows:
+    """H and R of the zero-velocity update over a period of ``period_s`` seconds: the
+    speed is zero (to 1 mm/s), the mean compensated gyro rate is the gyro bias and the
+    mean specific force is the accelerometer bias, each to its white noise averaged over
+    the period."""
+    rows: list[tuple[int, float]] = [(S.V_A, 1e-6)]
+    if gyro_rows:
+        rows.append((S.B_G, densities[0] ** 2 / period_s + 1e-10))
+    if accel_rows:
+        r_a = densities[1] ** 2 / period_s + 1e-8
+        rows.append((S.B_AX, r_a))
+        rows.append((S.B_AY, r_a))
+    H = np.zeros((len(rows), S.SIZE))
+    for i, (state_index, _r) in enumerate(rows):
+        H[i, state_index] = 1.0
+    R = np.diag([r for _i, r in rows])
+    return _ZeroVelocityRows(tuple(i for i, _r in rows), _read_only(H), _read_only(R))
 
 
 def _transition_and_noise(
@@ -530,7 +620,7 @@ def _transition_and_noise(
         + gyro_model.transition_entries(dt, yaw_rate)
         + accel_model.transition_entries(dt, theta_g_mid, v_mid, yaw_rate, lever)
     )
-    Q = _constant_noise(params, dt).copy()
+    Q = _tick_constants(params, dt).noise.copy()
     Q.ravel()[_Q_SLIP_FLAT] = odometry_model.noise_entries(
         c, s, track, slip_variances[0], slip_variances[1]
     )
@@ -649,12 +739,14 @@ def step(
             events.append(ev)
 
     # --- predict (Eq. 10) --------------------------------------------------------------------
+    consts = _tick_constants(params, dt)
     deweighted = not wheels_ok or state.wheel_event_open
+    lever = geometry.accel_lever_arm_m
     common_var, diff_var = odometry_model.slip_variances(
         d_left,
         d_right,
         params.wheel_variance_per_m,
-        accel_x + geometry.accel_lever_arm_m * yaw_rate * yaw_rate if accel_ok else 0.0,
+        accel_x + lever * yaw_rate * yaw_rate if accel_ok else 0.0,
         speed * yaw_rate,
         params.traction_slip_per_mps2,
         params.lateral_slip_per_mps2,
@@ -663,8 +755,9 @@ def step(
     if deweighted and gyro_ok:  # (with the gyro gone, the wheels are all there is)
         common_var *= params.deweight_factor
         diff_var *= params.deweight_factor
+    solutions = state.solutions
     dtheta_e = (d_right - d_left) / track
-    theta_mid = state.solutions.theta_e + 0.5 * dtheta_e
+    theta_mid = solutions.theta_e + 0.5 * dtheta_e
     F, Q = _transition_and_noise(
         state,
         geometry,
@@ -677,12 +770,12 @@ def step(
         yaw_rate,
         accel_x,
         (common_var, diff_var),
-        gyro_deweight=1.0 if gyro_ok else params.deweight_factor,
-        accel_deweight=1.0 if accel_ok else params.deweight_factor,
+        1.0 if gyro_ok else params.deweight_factor,
+        1.0 if accel_ok else params.deweight_factor,
     )
     P = kalman.predict_covariance(state.P, F, Q)
-    solutions = state.solutions
-    if state.ticks == 0 and wheels_ok:
+    ticks = state.ticks
+    if ticks == 0 and wheels_ok:
         # A filter started on a moving vehicle: the accelerometer's speed starts from the
         # first tick's wheel speed (0 for a robot that starts at rest), not from zero.
         solutions = solutions._replace(v_a=speed)
@@ -692,7 +785,8 @@ def step(
 
     # --- accumulate the averaged aids ---------------------------------------------------
     acc = state.period
-    yaw_accel = (yaw_rate - state.last_yaw_rate) / dt if state.ticks > 0 else 0.0
+    left_speed = d_left / dt
+    right_speed = d_right / dt
     lateral_ok = (
         params.lateral_aid
         and accel_ok
@@ -701,192 +795,89 @@ def step(
         and not at_rest
         and abs(speed) >= params.lateral_min_speed_mps
     )
-    # a_y = v omega + L domega/dt, with the prediction moved back to the accelerometer's
-    # sample time: v by its delay (dv/dt from the forward channel), omega by the
-    # difference of the two sensors' delays.
-    lever = geometry.accel_lever_arm_m
-    forward_accel = accel_x + lever * yaw_rate * yaw_rate
-    lateral_prediction = (
-        speed * yaw_rate
-        + lever * yaw_accel
-        - params.accel_delay_s * forward_accel * yaw_rate
-        - (params.accel_delay_s - params.gyro_delay_s) * speed * yaw_accel
-    )
-    lateral_residual = accel_y - lateral_prediction
-    acc = PeriodAccumulator(
-        acc.ticks + 1,
-        acc.rest_ticks + (1 if at_rest else 0),
-        acc.sum_lateral_residual + (lateral_residual if lateral_ok else 0.0),
-        acc.sum_speed + (speed if lateral_ok else 0.0),
-        acc.sum_yaw_rate + (yaw_rate if lateral_ok else 0.0),
-        acc.sum_right_speed + (d_right / dt if lateral_ok else 0.0),
-        acc.sum_left_speed + (d_left / dt if lateral_ok else 0.0),
-        acc.sum_gyro_rate + (yaw_rate if gyro_ok else 0.0),
-        acc.sum_accel_x + (accel_x if accel_ok else 0.0),
-        acc.sum_accel_y + (accel_y if accel_ok else 0.0),
-        acc.lateral_ticks + (1 if lateral_ok else 0),
-        acc.accel_ticks + (1 if accel_ok else 0),
-        acc.gyro_ticks + (1 if gyro_ok else 0),
-    )
+    if lateral_ok:
+        yaw_accel = (yaw_rate - state.last_yaw_rate) / dt if ticks > 0 else 0.0
+        # a_y = v omega + L domega/dt, with the prediction moved back to the
+        # accelerometer's sample time: v by its delay (dv/dt from the forward channel),
+        # omega by the difference of the two sensors' delays.
+        forward_accel = accel_x + lever * yaw_rate * yaw_rate
+        lateral_prediction = (
+            speed * yaw_rate
+            + lever * yaw_accel
+            - params.accel_delay_s * forward_accel * yaw_rate
+            - (params.accel_delay_s - params.gyro_delay_s) * speed * yaw_accel
+        )
+        acc = PeriodAccumulator(
+            acc.ticks + 1,
+            acc.rest_ticks + (1 if at_rest else 0),
+            acc.sum_lateral_residual + (accel_y - lateral_prediction),
+            acc.sum_speed + speed,
+            acc.sum_yaw_rate + yaw_rate,
+            acc.sum_right_speed + right_speed,
+            acc.sum_left_speed + left_speed,
+            acc.sum_gyro_rate + yaw_rate,
+            acc.sum_accel_x + accel_x,
+            acc.sum_accel_y + accel_y,
+            acc.lateral_ticks + 1,
+            acc.accel_ticks + 1,
+            acc.gyro_ticks + 1,
+        )
+    else:  # (the lateral sums are left as they are: adding 0.0 to a sum changes nothing)
+        acc = PeriodAccumulator(
+            acc.ticks + 1,
+            acc.rest_ticks + (1 if at_rest else 0),
+            acc.sum_lateral_residual,
+            acc.sum_speed,
+            acc.sum_yaw_rate,
+            acc.sum_right_speed,
+            acc.sum_left_speed,
+            acc.sum_gyro_rate + (yaw_rate if gyro_ok else 0.0),
+            acc.sum_accel_x + (accel_x if accel_ok else 0.0),
+            acc.sum_accel_y + (accel_y if accel_ok else 0.0),
+            acc.lateral_ticks,
+            acc.accel_ticks + (1 if accel_ok else 0),
+            acc.gyro_ticks + (1 if gyro_ok else 0),
+        )
 
-    statuses: list[UpdateStatus] = []
     cusum = state.cusum
     clear_streak = state.clear_streak
-    new_cal = cal
-    period_ticks = max(1, round(params.update_period_s / dt))
-    consider = _CONSIDER_GYRO_SCALE if params.consider_gyro_scale else None
-    eq12_consider = (
-        _CONSIDER_IN_EQ12_HEADING
-        if params.accelerometer_corrects_odometry
-        else _CONSIDER_IN_EQ12_ODOMETRY
-    )
-    if acc.ticks >= period_ticks:
-        period_s = acc.ticks * dt
-        x: Array = np.zeros(S.SIZE)
-        # --- Eq. 11: odometry heading vs gyro heading ------------------------------------
-        if gyro_ok:
-            x, P, st, open_events, cusum, clear_streak, evs = _heading_update(
-                x,
-                P,
-                solutions,
-                track,
-                params,
-                frame.t_ns,
-                open_events,
-                cusum,
-                clear_streak,
-                wheels_ok,
-                deweighted,
-                yaw_rate,
-                params.gyro_delay_s - 0.5 * dt,
-                consider,
-            )
-            statuses.append(st)
-            events.extend(evs)
-        # --- Eq. 12: odometry position vs accelerometer position -----------------------
-        if accel_ok and gyro_ok:
-            # the accelerometer's solution trails by its filters' delay (less half a
-            # tick, as for the gyro): advance it along its own velocity
-            lead = solutions.v_a * (params.accel_delay_s - 0.5 * dt)
-            z = np.array(
-                [
-                    solutions.x_e - (solutions.x_a + lead * math.cos(solutions.theta_g)),
-                    solutions.y_e - (solutions.y_a + lead * math.sin(solutions.theta_g)),
-                ]
-            )
-            H = _H_EQ12
-            r = params.position_noise_floor_m**2 + params.wheel_resolution_m**2 / 6.0
-            R = _EYE2 * r
-            x, P, st = kalman.update(
-                x,
-                P,
-                z,
-                H,
-                R,
-                source="odometry_accelerometer_position",
-                t_ns=frame.t_ns,
-                consider=eq12_consider,
-                gate_probability=params.gate_probability,
-            )
-            statuses.append(st)
-            if st.rejected:  # the accelerometer solution has diverged: re-seed it
-                P[S.X_A, :] = P[S.X_E, :]
-                P[:, S.X_A] = P[:, S.X_E]
-                P[S.Y_A, :] = P[S.Y_E, :]
-                P[:, S.Y_A] = P[:, S.Y_E]
-                P[S.X_A, S.X_A] += 1.0
-                P[S.Y_A, S.Y_A] += 1.0
-                x, P, st2 = kalman.update(
-                    x,
-                    P,
-                    z,
-                    H,
-                    R,
-                    source="odometry_accelerometer_position",
-                    t_ns=frame.t_ns,
-                    consider=eq12_consider,
-                )
-                statuses.append(replace(st2, rejected=True, deweighted=True))
-        # --- lateral aid: a_y = v omega + L domega/dt -------------------------------------
-        if acc.lateral_ticks >= max(1, period_ticks // 2):
-            n = acc.lateral_ticks
-            v_mean = acc.sum_speed / n
-            w_mean = acc.sum_yaw_rate / n
-            z = np.array([acc.sum_lateral_residual / n])
-            H = np.zeros((1, S.SIZE))
-            H[0, S.B_AY] = 1.0
-            H[0, S.B_G] = -v_mean
-            H[0, S.S_G] = -v_mean * w_mean
-            H[0, S.EPS_R] = -0.5 * w_mean * acc.sum_right_speed / n
-            H[0, S.EPS_L] = -0.5 * w_mean * acc.sum_left_speed / n
-            r = params.lateral_sigma_mps2**2 + effective_densities(params, dt)[1] ** 2 / (n * dt)
-            x, P, st = kalman.update(
-                x,
-                P,
-                z,
-                H,
-                np.array([[r]]),
-                source="lateral_acceleration",
-                t_ns=frame.t_ns,
-                consider=consider,
-                gate_probability=params.gate_probability,
-            )
-            statuses.append(st)
-        # --- zero-velocity update at rest ------------------------------------------------
-        if acc.rest_ticks == acc.ticks and at_rest:
-            rows: list[tuple[int, float, float]] = [(S.V_A, solutions.v_a, 1e-6)]
-            if acc.gyro_ticks == acc.ticks:
-                rows.append(
-                    (
-                        S.B_G,
-                        acc.sum_gyro_rate / acc.ticks,
-                        effective_densities(params, dt)[0] ** 2 / period_s + 1e-10,
-                    )
-                )
-            if acc.accel_ticks == acc.ticks:
-                r_a = effective_densities(params, dt)[1] ** 2 / period_s + 1e-8
-                rows.append((S.B_AX, acc.sum_accel_x / acc.ticks, r_a))
-                rows.append((S.B_AY, acc.sum_accel_y / acc.ticks, r_a))
-            z = np.array([row[1] for row in rows])
-            H = np.zeros((len(rows), S.SIZE))
-            for i, row in enumerate(rows):
-                H[i, row[0]] = 1.0
-            R = np.diag([row[2] for row in rows])
-            x, P, st = kalman.update(
-                x,
-                P,
-                z,
-                H,
-                R,
-                source="zero_velocity",
-                t_ns=frame.t_ns,
-                consider=consider,
-                gate_probability=params.gate_probability,
-                apply_when_rejected=True,
-            )
-            statuses.append(st)
-        # --- feedback: solutions minus their errors, calibrations plus residuals ----------
-        dx = [float(v) for v in x]
-        solutions = Solutions(
-            solutions.x_e - dx[S.X_E],
-            solutions.y_e - dx[S.Y_E],
-            solutions.theta_e - dx[S.TH_E],
-            solutions.theta_g - dx[S.TH_G],
-            solutions.v_a - dx[S.V_A],
-            solutions.x_a - dx[S.X_A],
-            solutions.y_a - dx[S.Y_A],
+    if acc.ticks < consts.period_ticks:
+        new_cal = cal
+        statuses: tuple[UpdateStatus, ...] = ()
+        wheel_event_open = state.wheel_event_open
+    else:
+        (
+            solutions,
+            new_cal,
+            P,
+            statuses,
+            open_events,
+            cusum,
+            clear_streak,
+        ) = _update_and_feed_back(
+            consts,
+            solutions,
+            cal,
+            P,
+            acc,
+            frame.t_ns,
+            dt,
+            track,
+            yaw_rate,
+            wheels_ok,
+            gyro_ok,
+            accel_ok,
+            at_rest,
+            deweighted,
+            open_events,
+            cusum,
+            clear_streak,
+            events,
         )
-        new_cal = Calibration(
-            wheel_scale_left=cal.wheel_scale_left + dx[S.EPS_L] * (1.0 + cal.wheel_scale_left),
-            wheel_scale_right=cal.wheel_scale_right + dx[S.EPS_R] * (1.0 + cal.wheel_scale_right),
-            track_correction_m=cal.track_correction_m + dx[S.TRACK],
-            gyro_bias_rps=cal.gyro_bias_rps + dx[S.B_G],
-            accel_bias_x_mps2=cal.accel_bias_x_mps2 + dx[S.B_AX],
-            accel_bias_y_mps2=cal.accel_bias_y_mps2 + dx[S.B_AY],
-            gyro_scale=cal.gyro_scale + dx[S.S_G] * (1.0 + cal.gyro_scale),
-        )
-        acc = PeriodAccumulator()
+        acc = _EMPTY_PERIOD
+        wheel_event_open = _wheel_event_open(open_events) if statuses else state.wheel_event_open
 
+    heading_delay_s = consts.gyro_lead_s
     new_state = FilterState(
         frame.t_ns,
         solutions,
@@ -895,25 +886,226 @@ def step(
         still_s,
         at_rest,
         yaw_rate,
-        d_left / dt,
-        d_right / dt,
+        left_speed,
+        right_speed,
         accel_x,
         accel_y,
         acc,
         cusum,
         open_events,
         clear_streak,
-        state.ticks + 1,
+        ticks + 1,
         sensors_ok,
-        (
-            open_events.get("wheel_slip") is not None
-            or open_events.get("sustained_wheel_slip") is not None
-        )
-        if statuses
-        else state.wheel_event_open,
-        params.gyro_delay_s - 0.5 * dt,
+        wheel_event_open,
+        heading_delay_s,
     )
-    return new_state, _output(new_state, params, speed, yaw_rate, statuses, events)
+    pose = Pose2D(
+        frame.t_ns, solutions.x_e, solutions.y_e, solutions.theta_g + yaw_rate * heading_delay_s
+    )
+    output = FusionOutput(
+        pose, speed, yaw_rate, new_cal, P, statuses, tuple(events) if events else (), at_rest
+    )
+    return new_state, output
+
+
+_EMPTY_PERIOD = PeriodAccumulator()
+_WHEEL_CAUSES = ("wheel_slip", "sustained_wheel_slip")
+
+
+def _wheel_event_open(open_events: OpenEvents) -> bool:
+    """A wheel_slip or sustained_wheel_slip event is open."""
+    return any(event.cause in _WHEEL_CAUSES for event in open_events.events)
+
+
+def _update_and_feed_back(
+    consts: _TickConstants,
+    solutions: Solutions,
+    cal: Calibration,
+    P: Array,
+    acc: PeriodAccumulator,
+    t_ns: int,
+    dt: float,
+    track: float,
+    yaw_rate: float,
+    wheels_ok: bool,
+    gyro_ok: bool,
+    accel_ok: bool,
+    at_rest: bool,
+    deweighted: bool,
+    open_events: OpenEvents,
+    cusum: CusumState,
+    clear_streak: int,
+    events: list[ChangeEvent],
+) -> tuple[
+    Solutions,
+    Calibration,
+    Array,
+    tuple[UpdateStatus, ...],
+    OpenEvents,
+    CusumState,
+    int,
+]:
+    """The updates of one period (Eqs. 11 and 12, the lateral aid, the zero-velocity
+    update) and the feedback; appends the change events to ``events``."""
+    params = consts.params
+    consider = consts.consider
+    statuses: list[UpdateStatus] = []
+    x: Array = np.zeros(S.SIZE)
+    # --- Eq. 11: odometry heading vs gyro heading ------------------------------------
+    if gyro_ok:
+        x, P, st, open_events, cusum, clear_streak, evs = _heading_update(
+            x,
+            P,
+            solutions,
+            track,
+            params,
+            t_ns,
+            open_events,
+            cusum,
+            clear_streak,
+            wheels_ok,
+            deweighted,
+            yaw_rate,
+            consts.gyro_lead_s,
+            consider,
+        )
+        statuses.append(st)
+        if evs:
+            events.extend(evs)
+    # --- Eq. 12: odometry position vs accelerometer position -----------------------
+    if accel_ok and gyro_ok:
+        # the accelerometer's solution trails by its filters' delay (less half a
+        # tick, as for the gyro): advance it along its own velocity
+        lead = solutions.v_a * consts.accel_lead_s
+        z = np.array(
+            [
+                solutions.x_e - (solutions.x_a + lead * math.cos(solutions.theta_g)),
+                solutions.y_e - (solutions.y_a + lead * math.sin(solutions.theta_g)),
+            ]
+        )
+        H = _H_EQ12
+        R = consts.eq12_R
+        x, P, st = kalman.update(
+            x,
+            P,
+            z,
+            H,
+            R,
+            source="odometry_accelerometer_position",
+            t_ns=t_ns,
+            consider=consts.eq12_consider,
+            gate_probability=params.gate_probability,
+        )
+        statuses.append(st)
+        if st.rejected:  # the accelerometer solution has diverged: re-seed it
+            P[S.X_A, :] = P[S.X_E, :]
+            P[:, S.X_A] = P[:, S.X_E]
+            P[S.Y_A, :] = P[S.Y_E, :]
+            P[:, S.Y_A] = P[:, S.Y_E]
+            P[S.X_A, S.X_A] += 1.0
+            P[S.Y_A, S.Y_A] += 1.0
+            x, P, st2 = kalman.update(
+                x,
+                P,
+                z,
+                H,
+                R,
+                source="odometry_accelerometer_position",
+                t_ns=t_ns,
+                consider=consts.eq12_consider,
+            )
+            statuses.append(_flagged(st2, rejected=True, fused=st2.fused, deweighted=True))
+    # --- lateral aid: a_y = v omega + L domega/dt -------------------------------------
+    period_ticks = consts.period_ticks
+    if acc.lateral_ticks >= max(1, period_ticks // 2):
+        n = acc.lateral_ticks
+        v_mean = acc.sum_speed / n
+        w_mean = acc.sum_yaw_rate / n
+        z = np.array([acc.sum_lateral_residual / n])
+        H = np.zeros((1, S.SIZE))
+        H[0, S.B_AY] = 1.0
+        H[0, S.B_G] = -v_mean
+        H[0, S.S_G] = -v_mean * w_mean
+        H[0, S.EPS_R] = -0.5 * w_mean * acc.sum_right_speed / n
+        H[0, S.EPS_L] = -0.5 * w_mean * acc.sum_left_speed / n
+        r = params.lateral_sigma_mps2**2 + consts.densities[1] ** 2 / (n * dt)
+        x, P, st = kalman.update(
+            x,
+            P,
+            z,
+            H,
+            np.array([[r]]),
+            source="lateral_acceleration",
+            t_ns=t_ns,
+            consider=consider,
+            gate_probability=params.gate_probability,
+        )
+        statuses.append(st)
+    # --- zero-velocity update at rest ------------------------------------------------
+    ticks = acc.ticks
+    if acc.rest_ticks == ticks and at_rest:
+        gyro_rows = acc.gyro_ticks == ticks
+        accel_rows = acc.accel_ticks == ticks
+        if ticks == period_ticks:
+            rows = consts.zero_velocity[gyro_rows, accel_rows]
+        else:  # a period of another length (dt changed within it)
+            rows = _zero_velocity_rows(params, consts.densities, ticks * dt, gyro_rows, accel_rows)
+        values = [solutions.v_a]
+        if gyro_rows:
+            values.append(acc.sum_gyro_rate / ticks)
+        if accel_rows:
+            values.append(acc.sum_accel_x / ticks)
+            values.append(acc.sum_accel_y / ticks)
+        x, P, st = kalman.update(
+            x,
+            P,
+            np.array(values),
+            rows.H,
+            rows.R,
+            source="zero_velocity",
+            t_ns=t_ns,
+            consider=consider,
+            gate_probability=params.gate_probability,
+            apply_when_rejected=True,
+        )
+        statuses.append(st)
+    # --- feedback: solutions minus their errors, calibrations plus residuals ----------
+    dx = x.tolist()
+    solutions = Solutions(
+        solutions.x_e - dx[S.X_E],
+        solutions.y_e - dx[S.Y_E],
+        solutions.theta_e - dx[S.TH_E],
+        solutions.theta_g - dx[S.TH_G],
+        solutions.v_a - dx[S.V_A],
+        solutions.x_a - dx[S.X_A],
+        solutions.y_a - dx[S.Y_A],
+    )
+    new_cal = Calibration(
+        cal.wheel_scale_left + dx[S.EPS_L] * (1.0 + cal.wheel_scale_left),
+        cal.wheel_scale_right + dx[S.EPS_R] * (1.0 + cal.wheel_scale_right),
+        cal.track_correction_m + dx[S.TRACK],
+        cal.gyro_bias_rps + dx[S.B_G],
+        cal.accel_bias_x_mps2 + dx[S.B_AX],
+        cal.accel_bias_y_mps2 + dx[S.B_AY],
+        cal.gyro_scale + dx[S.S_G] * (1.0 + cal.gyro_scale),
+    )
+    return solutions, new_cal, P, tuple(statuses), open_events, cusum, clear_streak
+
+
+def _flagged(st: UpdateStatus, *, rejected: bool, fused: bool, deweighted: bool) -> UpdateStatus:
+    """``st`` with other flags (a new record: the fields in order, no dataclass replace)."""
+    return UpdateStatus(
+        st.source,
+        st.t_ns,
+        st.observation,
+        st.innovation,
+        st.innovation_variance,
+        st.nis,
+        st.test_ratio,
+        rejected,
+        fused,
+        deweighted,
+    )
 
 
 def _heading_update(
@@ -990,17 +1182,17 @@ def _heading_update(
         x, P, _ = kalman.update(
             x, P, z, H, R, source="odometry_gyro_heading", t_ns=t_ns, consider=consider
         )
-        st = replace(st, fused=True, deweighted=True)
+        st = _flagged(st, rejected=rejected, fused=True, deweighted=True)
     else:
         x, P = gated_x, gated_P
         clear_streak += 1
-        if clear_streak >= params.event_clear_updates:
-            for cause in ("wheel_slip", "sustained_wheel_slip"):
+        if clear_streak >= params.event_clear_updates and _wheel_event_open(open_events):
+            for cause in _WHEEL_CAUSES:
                 open_events, ev = open_events.close(cause, t_ns)
                 if ev is not None:
                     events.append(ev)
         if deweighted:
-            st = replace(st, deweighted=True)
+            st = _flagged(st, rejected=rejected, fused=st.fused, deweighted=True)
     return x, P, st, open_events, cusum, clear_streak, events
 
 
@@ -1009,26 +1201,6 @@ def _fused_pose(state: FilterState, params: ErrorModelParams) -> Pose2D:
     sol = state.solutions
     theta = sol.theta_g + state.last_yaw_rate * state.heading_delay_s
     return Pose2D(state.t_ns, sol.x_e, sol.y_e, theta)
-
-
-def _output(
-    state: FilterState,
-    params: ErrorModelParams,
-    speed: float,
-    yaw_rate: float,
-    statuses: list[UpdateStatus],
-    events: list[ChangeEvent],
-) -> FusionOutput:
-    return FusionOutput(
-        _fused_pose(state, params),
-        speed,
-        yaw_rate,
-        state.calibration,
-        state.P,
-        tuple(statuses),
-        tuple(events),
-        state.at_rest,
-    )
 
 
 class ErrorModelFilter:

@@ -126,34 +126,43 @@ def update(
         zeroed, so they are never updated, while their uncertainty still enters S and the
         other states' covariance. The Joseph form is exact for such a suboptimal gain.
     Returns the new (x, P) and the :class:`UpdateStatus` of this update.
+
+    Cost: every numpy call on these small arrays costs about a microsecond of overhead,
+    whatever its size, so the scalar aid (m = 1) is done with broadcast products instead
+    of 1 x 1 matrices (the same roundings: each entry is one product either way).
     """
     m = z.shape[0]
     if H.shape != (m, x.shape[0]) or R.shape != (m, m):
         raise InvalidInputError(
             f"update({source!r}): H {H.shape} / R {R.shape} do not fit z ({m},) and x {x.shape}"
         )
-    observation = z.tolist()
+    observation = tuple(z.tolist())
     if not all(map(math.isfinite, observation)):
         raise InvalidInputError(f"update({source!r}): observation is not finite: {z!r}")
     nu = z - H @ x
     PHt = P @ H.T
     S = H @ PHt + R
+    S_inv: Array | None = None
     if m == 1:  # scalar aid: no factorisation needed
-        s = float(S[0, 0])
+        s = S.item()
         if not s > 0.0:
             raise NumericalError(f"update({source!r}): innovation variance {s!r} is not > 0")
-        S_inv = np.array([[1.0 / s]])
-        nis = float(nu[0]) ** 2 / s
+        nu0 = nu.item()
+        nis = nu0**2 / s
+        innovation: tuple[float, ...] = (nu0,)
+        innovation_variance: tuple[float, ...] = (s,)
     elif m == 2:  # closed form; PD iff the leading minors are positive
-        a, b, d = float(S[0, 0]), float(0.5 * (S[0, 1] + S[1, 0])), float(S[1, 1])
+        (a, s01), (s10, d) = S.tolist()
+        b = 0.5 * (s01 + s10)
         det = a * d - b * b
         if not (a > 0.0 and det > 0.0):
             raise NumericalError(
                 f"update({source!r}): innovation covariance is not positive definite: {S!r}"
             )
         S_inv = np.array([[d / det, -b / det], [-b / det, a / det]])
-        n0, n1 = float(nu[0]), float(nu[1])
+        n0, n1 = innovation = tuple(nu.tolist())
         nis = (d * n0 * n0 - 2.0 * b * n0 * n1 + a * n1 * n1) / det
+        innovation_variance = (a, d)
     else:
         try:
             L_inv = np.linalg.inv(np.linalg.cholesky(S))
@@ -164,6 +173,8 @@ def update(
         S_inv = L_inv.T @ L_inv
         w = L_inv @ nu
         nis = float(w @ w)
+        innovation = tuple(nu.tolist())
+        innovation_variance = tuple(S.diagonal().tolist())
     if gate_probability is None:
         test_ratio = 0.0
         rejected = False
@@ -172,25 +183,32 @@ def update(
         rejected = test_ratio > 1.0
     fused = not rejected or apply_when_rejected
     if fused:
-        K = PHt @ S_inv
-        if consider is not None:
-            K[consider, :] = 0.0
-        x = x + K @ nu
-        A = _identity(x.shape[0]) - K @ H
-        KR = K * R[0, 0] if m == 1 else K @ R  # a scalar aid: one multiply
-        P = A @ P @ A.T + KR @ K.T
+        if S_inv is None:  # m == 1: K = P H^T / s, and K H, K R K^T are outer products
+            K = PHt * (1.0 / s)
+            if consider is not None:
+                K[consider] = 0.0
+            x = x + K @ nu
+            A = _identity(x.shape[0]) - K * H
+            P = A @ P @ A.T + (K * R.item()) * K.T
+        else:
+            K = PHt @ S_inv
+            if consider is not None:
+                K[consider] = 0.0
+            x = x + K @ nu
+            A = _identity(x.shape[0]) - K @ H
+            P = A @ P @ A.T + (K @ R) @ K.T
         P = P + P.T
         P *= 0.5
     status = UpdateStatus(
-        source=source,
-        t_ns=t_ns,
-        observation=tuple(observation),
-        innovation=tuple(nu.tolist()),
-        innovation_variance=tuple(S.diagonal().tolist()),
-        nis=nis,
-        test_ratio=test_ratio,
-        rejected=rejected,
-        fused=fused,
+        source,
+        t_ns,
+        observation,
+        innovation,
+        innovation_variance,
+        nis,
+        test_ratio,
+        rejected,
+        fused,
     )
     return x, P, status
 
