@@ -9,6 +9,13 @@ per-record dataclass of the stock reader costs ~8 us, about as much as the filte
 itself on a 10-minute log); the chunk's CRC is checked (``zlib.crc32``) and its schema
 and channel records are parsed with mcap's own record classes.
 
+A closed file read for a few of its topics (``posd replay``: 7 of ~19 messages a tick) is
+read through its index instead (:class:`_IndexPlan`): the summary's chunk indexes give
+each chunk and its message index records, whose offsets lead straight to the wanted
+messages, so the others are never touched. Every chunk is still decompressed and its CRC
+checked; the results (messages, :class:`ReadReport`) are the full walk's, and a file whose
+index does not check out against its records gets the full walk.
+
 Times: ``log_time`` / ``publish_time`` are integer ns since the Unix epoch (posd writes the
 acquisition time mapped to wall time); message ``t_ns`` fields are monotonic ns.
 """
@@ -18,12 +25,13 @@ from __future__ import annotations
 import json
 import os
 import struct
+import sys
 import zlib
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 from io import BytesIO
 from pathlib import Path
-from typing import Any
+from typing import Any, BinaryIO
 
 from mcap.data_stream import ReadDataStream
 from mcap.exceptions import McapError
@@ -31,6 +39,7 @@ from mcap.opcode import Opcode
 from mcap.records import (
     Channel,
     Chunk,
+    ChunkIndex,
     DataEnd,
     Footer,
     Message,
@@ -39,6 +48,7 @@ from mcap.records import (
     Statistics,
 )
 from mcap.stream_reader import StreamReader
+from mcap.summary import Summary
 
 from services.audit.errors import AuditError, NotMcapError
 
@@ -49,6 +59,22 @@ _SCAN_HEAD = struct.Struct("<BQH")
 """a record's opcode and length and, for a message, its channel id"""
 _MESSAGE_TIMES = struct.Struct("<QQ")
 """a message's log_time and publish_time (after channel id and sequence)"""
+
+_MESSAGE_HEAD = struct.Struct("<BQHIQQ")
+"""a message record's opcode, length, channel id, sequence, log_time, publish_time"""
+_CHUNK_HEAD = struct.Struct("<BQQQQII")
+"""a chunk record's opcode, length, start and end time, uncompressed size and CRC, and
+the length of its compression name"""
+_INDEX_HEAD = struct.Struct("<BQHI")
+"""a message index record's opcode, length, channel id and length of its entries"""
+_U64 = struct.Struct("<Q")
+_FOOTER = struct.Struct("<BQQQI")
+"""the footer record: opcode, length, summary_start, summary_offset_start, summary_crc"""
+_OP_HEADER, _OP_CHUNK, _OP_MESSAGE_INDEX, _OP_DATA_END = 0x01, 0x06, 0x07, 0x0F
+_OP_ATTACHMENT, _OP_METADATA = 0x09, 0x0C
+INDEX_SHARE = 0.5
+"""the index path is taken when the wanted topics hold less than this share of the
+file's messages (above it, walking every record costs less than following offsets)"""
 
 RawMessage = tuple[str, int, int, bytes]
 """(topic, log_time_ns, publish_time_ns, payload bytes)"""
@@ -86,6 +112,19 @@ class ReadReport:
     chunks: int = 0
 
 
+@dataclass(frozen=True)
+class _IndexPlan:
+    """How a closed file is read through its index: the chunks (file order) from the
+    summary's chunk indexes, what lies between them (checked once: no message and no
+    chunk outside the index), and the statistics' message counts to check against."""
+
+    chunks: tuple[ChunkIndex, ...]
+    message_count: int
+    channel_message_counts: dict[int, int]
+    gap_records: tuple[Schema | Channel | Metadata, ...]
+    """the schema, channel and metadata records between the chunks, in file order"""
+
+
 @dataclass
 class McapLog:
     """One MCAP file: schemas, channels and metadata (from the file's head, so also on a
@@ -100,6 +139,8 @@ class McapLog:
     channels: dict[int, Channel] = field(default_factory=dict)
     metadata: dict[str, dict[str, str]] = field(default_factory=dict)
     report: ReadReport | None = None
+    _plan: _IndexPlan | bool | None = field(default=False, repr=False, compare=False)
+    """the index plan (False: not looked for yet; None: the file has none)"""
 
     @classmethod
     def open(cls, path: str | os.PathLike[str], *, full_pass: bool = True) -> McapLog:
@@ -133,6 +174,10 @@ class McapLog:
                 if summary is None or summary.statistics is None:
                     return False
                 metadata = {md.name: dict(md.metadata) for md in reader.iter_metadata()}
+                try:
+                    plan = _index_plan(fh, summary, _file_size(self.path))
+                except Exception:  # messages are read by the walk then
+                    plan = None
         except Exception:  # a torn file's tail is arbitrary bytes (mcap's
             # reader raises McapError, EOFError, OverflowError, ... on them): the full pass
             # reads such a file record by record and reports where it ends
@@ -140,6 +185,7 @@ class McapLog:
         self.schemas.update(summary.schemas)
         self.channels.update(summary.channels)
         self.metadata.update(metadata)
+        self._plan = plan
         size = _file_size(self.path)
         self.report = ReadReport(
             str(self.path),
@@ -216,6 +262,10 @@ class McapLog:
 
         for ch in self.channels.values():
             on_channel(ch)
+        plan = self._usable_plan(selected) if wanted else None
+        if plan is not None:
+            yield from self._indexed_batches(plan, selected, on_channel, report, progress)
+            return
         try:
             fh = open(self.path, "rb")  # noqa: SIM115 - closed in finally (generator)
         except OSError as exc:
@@ -271,6 +321,134 @@ class McapLog:
                 progress(report.bytes_recovered, report.file_size)
         finally:
             fh.close()
+
+    # -- the index path ---------------------------------------------------------------
+
+    def _usable_plan(self, selected: dict[int, str]) -> _IndexPlan | None:
+        """The index plan if it pays for these channels (:data:`INDEX_SHARE`), else None
+        (also for a file without one, or one known to be torn)."""
+        if self._plan is False:
+            self._plan = None
+            if self.report is None or self.report.complete:
+                self._plan = _load_plan(self.path)
+        plan = self._plan
+        if not isinstance(plan, _IndexPlan) or not selected:
+            return None
+        share = sum(plan.channel_message_counts.get(c, 0) for c in selected)
+        if share >= INDEX_SHARE * plan.message_count:
+            return None
+        return plan
+
+    def _indexed_batches(
+        self,
+        plan: _IndexPlan,
+        selected: dict[int, str],
+        on_channel: Callable[[Channel], None],
+        report: ReadReport,
+        progress: ProgressFn | None,
+    ) -> Iterator[list[RawMessage]]:
+        """:meth:`message_batches` through the index: the same batches, the same report."""
+        for record in plan.gap_records:
+            if isinstance(record, Channel):
+                on_channel(record)
+            elif isinstance(record, Schema):
+                self.schemas[record.id] = record
+            else:
+                self.metadata[record.name] = dict(record.metadata)
+        try:
+            fd = os.open(self.path, os.O_RDONLY)
+        except OSError as exc:
+            raise AuditError(f"{self.path}: cannot read: {exc.strerror or exc}") from None
+        try:
+            next_progress = 0
+            wanted = 0
+            broke = False
+            for index in plan.chunks:
+                report.bytes_recovered = index.chunk_start_offset
+                try:
+                    batch = self._indexed_chunk(fd, index, selected, on_channel, report)
+                except (McapError, ValueError, zlib.error, OSError) as exc:
+                    report.error = f"chunk at byte {report.bytes_recovered}: {exc}"
+                    broke = True
+                    break
+                wanted += len(batch)
+                if batch:
+                    yield batch
+                report.bytes_recovered = (
+                    index.chunk_start_offset + index.chunk_length + index.message_index_length
+                )
+                if progress is not None and report.bytes_recovered >= next_progress:
+                    progress(report.bytes_recovered, report.file_size)
+                    next_progress = report.bytes_recovered + (1 << 20)
+            if not broke:
+                # what the walk reads after the last chunk: DataEnd, the summary, the footer
+                report.bytes_recovered = report.file_size - len(MCAP_MAGIC)
+                report.has_statistics = report.complete = True
+                counted = sum(plan.channel_message_counts.get(c, 0) for c in selected)
+                if report.messages != plan.message_count or wanted != counted:
+                    report.error = (
+                        f"the message index lists {report.messages} messages "
+                        f"({wanted} of the topics read) where the statistics count "
+                        f"{plan.message_count} ({counted}): the index is inconsistent"
+                    )
+            if progress is not None:
+                progress(report.bytes_recovered, report.file_size)
+        finally:
+            os.close(fd)
+
+    def _indexed_chunk(
+        self,
+        fd: int,
+        index: ChunkIndex,
+        selected: dict[int, str],
+        on_channel: Callable[[Channel], None],
+        report: ReadReport,
+    ) -> list[RawMessage]:
+        """The wanted messages of one chunk, found through its message index records
+        (read with the chunk, in one ``pread``); its records walked by :meth:`_scan_chunk`
+        instead if an index entry does not lead to a wanted message record."""
+        start = index.chunk_start_offset
+        size = index.chunk_length + index.message_index_length
+        block = os.pread(fd, size, start)
+        where = f"{self.path}: the chunk index points at byte {start}"
+        if len(block) != size:
+            raise AuditError(f"{where}, {size} bytes of which the file does not hold")
+        opcode, length, _t0, _t1, usize, crc, name_len = _CHUNK_HEAD.unpack_from(block)
+        at = _CHUNK_HEAD.size + name_len
+        if opcode != _OP_CHUNK or 9 + length != index.chunk_length or at + 8 > length + 9:
+            raise AuditError(f"{where}, which holds no chunk of length {index.chunk_length}")
+        (data_length,) = _U64.unpack_from(block, at)
+        if at + 8 + data_length != index.chunk_length:
+            raise AuditError(f"{where}, whose records do not fill the chunk")
+        compression = block[_CHUNK_HEAD.size : at].decode()
+        report.chunks += 1
+        data = _decompressed(
+            compression, memoryview(block)[at + 8 : index.chunk_length], usize, crc
+        )
+        offsets, total = _indexed_offsets(block, index, selected)
+        if offsets is None:
+            return self._scan_chunk(data, selected, on_channel, report)
+        out: list[RawMessage] = []
+        append = out.append
+        unpack = _MESSAGE_HEAD.unpack_from
+        get = selected.get
+        end = len(data)
+        done = 0  # the end of the record before: the offsets are increasing
+        try:
+            for pos in offsets:
+                opcode, length, channel_id, _seq, log_time, publish_time = unpack(data, pos)
+                nxt = pos + 9 + length
+                topic = get(channel_id)
+                if opcode != _OP_MESSAGE or topic is None or pos < done or nxt > end:
+                    break
+                append((topic, log_time, publish_time, data[pos + 31 : nxt]))
+                done = nxt
+            else:
+                report.messages += total
+                return out
+        except struct.error:
+            pass
+        return self._scan_chunk(data, selected, on_channel, report)
 
     def _scan_chunk(
         self,
@@ -364,23 +542,153 @@ def _file_size(path: Path) -> int:
 
 
 def _decompress(chunk: Chunk) -> bytes:
-    if chunk.compression == "zstd":
+    return _decompressed(
+        chunk.compression, chunk.data, chunk.uncompressed_size, chunk.uncompressed_crc
+    )
+
+
+def _decompressed(
+    compression: str, records: bytes | memoryview, uncompressed_size: int, crc: int
+) -> bytes:
+    """A chunk's records, decompressed, their CRC checked (unless the writer left it 0)."""
+    if compression == "zstd":
         import zstandard
 
-        data: bytes = zstandard.decompress(chunk.data, chunk.uncompressed_size)
-    elif chunk.compression == "lz4":
+        data: bytes = zstandard.decompress(records, uncompressed_size)
+    elif compression == "lz4":
         try:
             import lz4.frame
         except ImportError:
             raise AuditError("an lz4-compressed chunk needs the 'lz4' package") from None
-        data = lz4.frame.decompress(chunk.data)
-    elif chunk.compression == "":
-        data = chunk.data
+        data = lz4.frame.decompress(records)
+    elif compression == "":
+        data = bytes(records)
     else:
-        raise AuditError(f"unknown chunk compression {chunk.compression!r}")
-    if chunk.uncompressed_crc != 0 and zlib.crc32(data) != chunk.uncompressed_crc:
+        raise AuditError(f"unknown chunk compression {compression!r}")
+    if crc != 0 and zlib.crc32(data) != crc:
         raise AuditError("chunk CRC mismatch (corrupt data)")
     return data
+
+
+_LITTLE_ENDIAN = sys.byteorder == "little"
+
+
+def _indexed_offsets(
+    block: bytes, index: ChunkIndex, selected: dict[int, str]
+) -> tuple[list[int] | None, int]:
+    """(the record offsets of the chunk's messages of ``selected`` channels, increasing;
+    how many messages its index lists in all) from the message index records after the
+    chunk in ``block``; (None, 0) if one of them does not frame as it should."""
+    start = index.chunk_start_offset
+    limit = len(block)
+    view = memoryview(block)
+    offsets: list[int] = []
+    total = 0
+    runs = 0
+    head = _INDEX_HEAD.unpack_from
+    for channel_id, at in index.message_index_offsets.items():
+        pos = at - start
+        if pos < index.chunk_length or pos + _INDEX_HEAD.size > limit:
+            return None, 0
+        opcode, length, index_channel, entries_length = head(block, pos)
+        first = pos + _INDEX_HEAD.size
+        if (
+            opcode != _OP_MESSAGE_INDEX
+            or index_channel != channel_id
+            or length != 6 + entries_length
+            or entries_length & 15
+            or first + entries_length > limit
+        ):
+            return None, 0
+        total += entries_length >> 4
+        if channel_id in selected and entries_length:
+            entries = view[first : first + entries_length]
+            if _LITTLE_ENDIAN:  # (log_time, offset) pairs of little-endian u64
+                offsets += entries.cast("Q")[1::2].tolist()
+            else:  # pragma: no cover - no big-endian machine here
+                offsets += struct.unpack(f"<{entries_length >> 3}Q", entries)[1::2]
+            runs += 1
+    if runs > 1:
+        offsets.sort()  # runs of increasing offsets, one per channel: file order
+    return offsets, total
+
+
+def _load_plan(path: Path) -> _IndexPlan | None:
+    """The index plan of a closed file (None if it has no usable summary)."""
+    from mcap.reader import SeekingReader
+
+    try:
+        with open(path, "rb") as fh:
+            summary = SeekingReader(fh, record_size_limit=None).get_summary()
+            if summary is None:
+                return None
+            return _index_plan(fh, summary, _file_size(path))
+    except Exception:  # as _read_summary: a torn tail is arbitrary bytes
+        return None
+
+
+def _index_plan(fh: BinaryIO, summary: Summary, size: int) -> _IndexPlan | None:
+    """How to read the file of ``summary`` through its index, or None if it cannot be:
+    no statistics or chunk indexes, a chunk without a message index, a channel the
+    summary does not know, or anything but schema, channel, metadata and attachment
+    records between the chunks (a message or a chunk there is found only by the walk)."""
+    stats = summary.statistics
+    chunks = tuple(sorted(summary.chunk_indexes, key=lambda c: c.chunk_start_offset))
+    if stats is None or not chunks:
+        return None
+    known = set(summary.channels)
+    for index in chunks:
+        if not index.message_index_length or not known.issuperset(index.message_index_offsets):
+            return None
+    fh.seek(size - len(MCAP_MAGIC) - _FOOTER.size)
+    footer = fh.read(_FOOTER.size)
+    if len(footer) != _FOOTER.size:
+        return None
+    opcode, length, summary_start, _offsets, _crc = _FOOTER.unpack(footer)
+    if opcode != Opcode.FOOTER or length != _FOOTER.size - 9 or not summary_start:
+        return None
+    records: list[Schema | Channel | Metadata] = []
+    pos = len(MCAP_MAGIC)
+    spans = [
+        (i.chunk_start_offset, i.chunk_start_offset + i.chunk_length + i.message_index_length)
+        for i in chunks
+    ]
+    for start, end in [*spans, (summary_start, summary_start)]:
+        if start < pos:
+            return None
+        fh.seek(pos)
+        gap = fh.read(start - pos)
+        if len(gap) != start - pos:
+            return None
+        at = 0
+        while at < len(gap):
+            if at + 9 > len(gap):
+                return None
+            opcode, length = _RECORD_HEAD.unpack_from(gap, at)
+            nxt = at + 9 + length
+            if nxt > len(gap):
+                return None
+            body = gap[at + 9 : nxt]
+            if opcode == _OP_SCHEMA:
+                records.append(Schema.read(ReadDataStream(BytesIO(body))))
+            elif opcode == _OP_CHANNEL:
+                channel = Channel.read(ReadDataStream(BytesIO(body)))
+                if channel.id not in known:
+                    return None
+                records.append(channel)
+            elif opcode == _OP_METADATA:
+                records.append(Metadata.read(ReadDataStream(BytesIO(body))))
+            elif not (
+                opcode == _OP_ATTACHMENT
+                or (opcode == _OP_HEADER and pos + at == len(MCAP_MAGIC))
+                or (opcode == _OP_DATA_END and start == summary_start and nxt == len(gap))
+            ):
+                return None
+            at = nxt
+        pos = end
+    return _IndexPlan(
+        chunks, stats.message_count, dict(stats.channel_message_counts), tuple(records)
+    )
 
 
 scan_json: Callable[[str, int], tuple[Any, int]] = json.JSONDecoder().scan_once  # type: ignore[attr-defined]
