@@ -83,13 +83,14 @@ def predict(x: Array, P: Array, F: Array, Q: Array) -> tuple[Array, Array]:
     In posd's error-state filter x is reset to zero after every feedback, so F x is
     usually zero; it is still computed so that the core is a general Kalman filter.
     """
-    return F @ x, predict_covariance(P, F, Q)
+    x_new: Array = F.dot(x)
+    return x_new, predict_covariance(P, F, Q)
 
 
 def predict_covariance(P: Array, F: Array, Q: Array) -> Array:
     """The covariance half of :func:`predict`: F P F^T + Q (for an error-state filter,
     whose state is zero between updates, the state half is zero work)."""
-    P_new: Array = F @ P @ F.T
+    P_new: Array = F.dot(P).dot(F.T)
     P_new += Q  # symmetric to rounding; every update re-symmetrises exactly
     return P_new
 
@@ -139,9 +140,9 @@ def update(
     observation = tuple(z.tolist())
     if not all(map(math.isfinite, observation)):
         raise InvalidInputError(f"update({source!r}): observation is not finite: {z!r}")
-    nu = z - H @ x
-    PHt = P @ H.T
-    S = H @ PHt + R
+    nu: Array = z - H.dot(x)
+    PHt: Array = P.dot(H.T)
+    S: Array = H.dot(PHt) + R
     S_inv: Array | None = None
     if m == 1:  # scalar aid: no factorisation needed
         s = S.item()
@@ -170,8 +171,8 @@ def update(
             raise NumericalError(
                 f"update({source!r}): innovation covariance is not positive definite: {S!r}"
             ) from exc
-        S_inv = L_inv.T @ L_inv
-        w = L_inv @ nu
+        S_inv = L_inv.T.dot(L_inv)
+        w = L_inv.dot(nu)
         nis = float(w @ w)
         innovation = tuple(nu.tolist())
         innovation_variance = tuple(S.diagonal().tolist())
@@ -187,16 +188,16 @@ def update(
             K = PHt * (1.0 / s)
             if consider is not None:
                 K[consider] = 0.0
-            x = x + K @ nu
+            x = x + K.dot(nu)
             A = _identity(x.shape[0]) - K * H
-            P = A @ P @ A.T + (K * R.item()) * K.T
+            P = A.dot(P).dot(A.T) + (K * R.item()) * K.T
         else:
-            K = PHt @ S_inv
+            K = PHt.dot(S_inv)
             if consider is not None:
                 K[consider] = 0.0
-            x = x + K @ nu
-            A = _identity(x.shape[0]) - K @ H
-            P = A @ P @ A.T + (K @ R) @ K.T
+            x = x + K.dot(nu)
+            A = _identity(x.shape[0]) - K.dot(H)
+            P = A.dot(P).dot(A.T) + K.dot(R).dot(K.T)
         P = P + P.T
         P *= 0.5
     status = UpdateStatus(
