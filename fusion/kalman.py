@@ -173,7 +173,7 @@ def update(
             ) from exc
         S_inv = L_inv.T.dot(L_inv)
         w = L_inv.dot(nu)
-        nis = float(w @ w)
+        nis = float(w.dot(w))
         innovation = tuple(nu.tolist())
         innovation_variance = tuple(S.diagonal().tolist())
     if gate_probability is None:
@@ -184,20 +184,13 @@ def update(
         rejected = test_ratio > 1.0
     fused = not rejected or apply_when_rejected
     if fused:
-        if S_inv is None:  # m == 1: K = P H^T / s, and K H, K R K^T are outer products
-            K = PHt * (1.0 / s)
-            if consider is not None:
-                K[consider] = 0.0
-            x = x + K.dot(nu)
-            A = _identity(x.shape[0]) - K * H
-            P = A.dot(P).dot(A.T) + (K * R.item()) * K.T
-        else:
-            K = PHt.dot(S_inv)
-            if consider is not None:
-                K[consider] = 0.0
-            x = x + K.dot(nu)
-            A = _identity(x.shape[0]) - K.dot(H)
-            P = A.dot(P).dot(A.T) + K.dot(R).dot(K.T)
+        # m == 1: K = P H^T / s, and K H, K R K^T are outer products (one product each)
+        K = PHt * (1.0 / s) if S_inv is None else PHt.dot(S_inv)
+        if consider is not None:
+            np.copyto(K, 0.0, where=consider[:, None])
+        x = x + K.dot(nu)
+        A = _identity(x.shape[0]) - K.dot(H)
+        P = A.dot(P).dot(A.T) + K.dot(R).dot(K.T)
         P = P + P.T
         P *= 0.5
     status = UpdateStatus(
