@@ -23,11 +23,15 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
+from scipy.linalg import lapack
 from scipy.stats import chi2
 
 from fusion.errors import InvalidInputError, NumericalError
 
 Array = NDArray[np.float64]
+
+_potrf = lapack.dpotrf  # (a, lower) -> (Cholesky factor, info), other triangle zeroed
+_trtri = lapack.dtrtri  # (c, lower) -> (inverse of the triangular c, info)
 
 
 @dataclass(frozen=True, slots=True)
@@ -164,16 +168,20 @@ def update(
         n0, n1 = innovation = tuple(nu.tolist())
         nis = (d * n0 * n0 - 2.0 * b * n0 * n1 + a * n1 * n1) / det
         innovation_variance = (a, d)
-    else:
-        try:
-            L_inv = np.linalg.inv(np.linalg.cholesky(S))
-        except np.linalg.LinAlgError as exc:
+    else:  # Cholesky factor and its triangular inverse straight from LAPACK (numpy's
+        # cholesky + inv cost ~4 us each on a 4 x 4, mostly in their Python wrappers)
+        L, info = _potrf(S, lower=1)
+        if info == 0:
+            L_inv, info = _trtri(L, lower=1)
+        if info != 0:
             raise NumericalError(
                 f"update({source!r}): innovation covariance is not positive definite: {S!r}"
-            ) from exc
+            )
         S_inv = L_inv.T.dot(L_inv)
         w = L_inv.dot(nu)
         nis = float(w.dot(w))
+        if not math.isfinite(nis):
+            raise NumericalError(f"update({source!r}): innovation covariance is not finite: {S!r}")
         innovation = tuple(nu.tolist())
         innovation_variance = tuple(S.diagonal().tolist())
     if gate_probability is None:
