@@ -7,6 +7,7 @@ lead to a message record, counts that disagree with the statistics)."""
 from __future__ import annotations
 
 import dataclasses
+import json
 import struct
 from pathlib import Path
 from typing import Any
@@ -18,7 +19,7 @@ from mcap.writer import CompressionType, Writer
 
 from services.audit import mcap_read
 from services.audit.errors import AuditError
-from services.audit.mcap_read import McapLog, _IndexPlan
+from services.audit.mcap_read import McapLog, _IndexPlan, raw_sample_layouts
 from services.config import load_config
 from services.daemon import Daemon
 from services.sd_notify import Notifier
@@ -316,3 +317,20 @@ def test_a_message_outside_the_chunks_sends_the_file_to_the_walk(
     assert not uses_index(path, ["/raw/a"], monkeypatch)
     got = [m for b in log.message_batches(["/raw/a"]) for m in b]
     assert len(got) == 11 and got[5] == ("/raw/a", 99, 99, b'{"loose":1}')
+
+
+def test_the_daemons_raw_samples_take_their_layouts(daemon_log: Path) -> None:
+    """Every raw sample the daemon writes is decoded by its schema's layout (the fast
+    path is the path), to exactly what ``json.loads`` gives."""
+    log = McapLog.open(daemon_log, full_pass=False)
+    layouts = raw_sample_layouts()
+    raw = [t for t in log.topics() if t.startswith(("/raw/counter/", "/raw/adc/"))]
+    assert raw
+    n = 0
+    for topic, _lt, _pt, payload in log.messages(raw):
+        layout = layouts[log.schema_name(topic)]
+        values = layout.values(payload)
+        assert values is not None, payload
+        assert dict(zip(layout.keys, values, strict=True)) == json.loads(payload)
+        n += 1
+    assert n == 400 * len(raw)

@@ -718,3 +718,115 @@ def quaternion_yaw(q: dict[str, float]) -> float:
 
     x, y, z, w = q["x"], q["y"], q["z"], q["w"]
     return math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+
+
+# -- flat JSON objects of a known layout ------------------------------------------------
+#
+# posd's raw samples are flat objects written by compiled encoders (daq.messages): compact,
+# keys in one order, every value a JSON scalar of the field's type. One regular
+# expression per layout takes such a payload apart; a value comes out as the C scanner
+# would make it (int() of an integer token, float() of a number token with a fraction or
+# an exponent, the characters of a string without escapes); anything else (other keys or
+# order, whitespace, escapes, non-ASCII, an integer in a float field, NaN, ...) does not
+# match and goes to the scanner.
+
+_INT = r"-?(?:0|[1-9][0-9]*+)"
+_FLOAT = r"-?(?:0|[1-9][0-9]*+)(?:\.[0-9]++(?:[eE][-+]?[0-9]++)?|[eE][-+]?[0-9]++)"
+_STR = r'"([ !#-\[\]-~]*+)"'
+"""printable ASCII but the quote and the backslash: a string with no escape"""
+_LEAF_PATTERN = {
+    "int": (f"({_INT})", "int({v})"),
+    "int?": (f"(?:null|({_INT}))", "(None if {v} is None else int({v}))"),
+    "float": (f"({_FLOAT})", "float({v})"),
+    "float?": (f"(?:null|({_FLOAT}))", "(None if {v} is None else float({v}))"),
+    "str": (_STR, "{v}"),
+    "str?": (f"(?:null|{_STR})", "{v}"),
+    "bool": ("(?:(t)rue|false)", "({v} is not None)"),
+}
+"""leaf spec (daq.messages' FieldSpec) -> (pattern with one group, its value from it)"""
+FLOAT_MEMO_SIZE = 1 << 14
+"""number tokens whose float a layout keeps (per layout): a sensor's values repeat (an ADC
+has a few hundred codes, a wheel's travel is a whole number of counts) and ``float()``
+of 17 digits costs as much as the rest of the field; the same token is the same float"""
+
+
+class FlatLayout:
+    """Decoder for the JSON objects of one flat layout (``spec``: daq.messages'
+    ``("obj", ((key, leaf), ...))`` with leaves int, float, str, bool, int?, float?,
+    str?), exact: :meth:`values` gives a payload's values in key order or None, and
+    whenever it gives them ``json.loads(payload)`` is the object of :attr:`keys` and
+    those values (same types, same floats bit for bit)."""
+
+    __slots__ = ("keys", "spec", "values")
+
+    def __init__(self, spec: Any) -> None:
+        import re
+
+        if not (isinstance(spec, tuple) and len(spec) == 2 and spec[0] == "obj"):
+            raise ValueError(f"a flat layout is an ('obj', fields) tuple, got {spec!r}")
+        self.spec = spec
+        self.keys: tuple[str, ...] = tuple(key for key, _leaf in spec[1])
+        parts, exprs = [], []
+        for k, (key, leaf) in enumerate(spec[1]):
+            if leaf not in _LEAF_PATTERN:
+                raise ValueError(f"field {key!r}: {leaf!r} is not a scalar leaf of a flat layout")
+            pattern, expr = _LEAF_PATTERN[leaf]
+            parts.append(re.escape(json.dumps(key) + ":") + pattern)
+            exprs.append(expr.format(v=f"g{k}"))
+        if len(set(self.keys)) != len(self.keys):
+            raise ValueError(f"a flat layout's keys are distinct, got {self.keys!r}")
+        match = re.compile(r"\{" + ",".join(parts) + r"\}").fullmatch
+        names = ", ".join(f"g{k}" for k in range(len(exprs))) + ","
+        lines = [
+            "def values(payload):",
+            "    try:",
+            "        m = match(payload.decode('ascii'))",
+            "        if m is None:",
+            "            return None",
+            f"        {names} = m.groups()",
+        ]
+        for k, (_key, leaf) in enumerate(spec[1]):
+            if leaf in ("float", "float?"):  # memoised float(): see FLOAT_MEMO_SIZE
+                lines += [
+                    f"        f{k} = floats_get(g{k})",
+                    f"        if f{k} is None"
+                    + (f" and g{k} is not None:" if leaf == "float?" else ":"),
+                    f"            f{k} = float(g{k})",
+                    "            if len(floats) < limit:",
+                    f"                floats[g{k}] = f{k}",
+                ]
+                exprs[k] = f"f{k}"
+        lines += [
+            f"        return ({', '.join(exprs)},)",
+            "    except ValueError:  # not ASCII, or an int() beyond Python's digit limit",
+            "        return None",
+        ]
+        source = "\n".join(lines) + "\n"
+        floats: dict[str, float] = {}
+        scope: dict[str, Any] = {
+            "match": match,
+            "floats": floats,
+            "floats_get": floats.get,
+            "limit": FLOAT_MEMO_SIZE,
+        }
+        exec(compile(source, f"<flat layout {self.keys[:3]}...>", "exec"), scope)
+        self.values: Callable[[bytes], tuple[Any, ...] | None] = scope["values"]
+
+    def decode(self, payload: bytes) -> Any:
+        """Exactly ``json.loads(payload)``: from :meth:`values` when the payload has this
+        layout, else from :func:`decode`."""
+        values = self.values(payload)
+        if values is None:
+            return decode(payload)
+        return dict(zip(self.keys, values, strict=True))
+
+
+def raw_sample_layouts() -> dict[str, FlatLayout]:
+    """The layouts of posd's raw samples by schema name (``posd.RawCounter``,
+    ``posd.RawCode``), from the same field specs as their encoders."""
+    from daq import messages
+
+    return {
+        model.schema_name: FlatLayout(messages.model_fields_spec(model))
+        for model in (messages.RawCounterMessage, messages.RawCodeMessage)
+    }
