@@ -451,7 +451,7 @@ class _ProcessTicks:
         self._progress = progress
         self._dumps = pickle.dumps
         self._loads = pickle.loads
-        self._pending: list[bytes] = []
+        self._pending: list[list[dict[str, Any]]] = []
         ctx = multiprocessing.get_context("fork")
         self._conn, child_conn = ctx.Pipe(duplex=True)
         self._child = ctx.Process(
@@ -506,8 +506,10 @@ class _ProcessTicks:
                 return
 
     def compare(self, replayed: list[dict[str, Any]]) -> None:
-        # pickled now: the pipeline's messages are not kept past their tick
-        self._pending.append(self._dumps(replayed, -1))
+        # kept (the pipeline does not touch its records again) and pickled a batch at a
+        # time: one pickle of 64 ticks' states shares their keys (interned strings) and
+        # costs the child a third of 64 separate ones to unpickle
+        self._pending.append(replayed)
         if len(self._pending) >= READER_BATCH_TICKS:
             self._send_pending()
 
@@ -562,7 +564,7 @@ def _reader_main(
     """The reader process: :func:`recorded_snapshots` into ``conn`` in batches of
     :data:`READER_BATCH_TICKS`, ``("ticks", [...], progress)``, then ``("end", reports,
     progress)`` or ``("error", exception, progress)``; meanwhile a thread compares the
-    replayed states the parent sends (``("states", [pickled list per tick])``, then
+    replayed states the parent sends (``("states", [states of a tick, ...])``, then
     ``("done", None)``) and the answer is ``("compared", result, None)``.
     ``parent_end``: the parent's end of the connection, inherited by the fork and closed
     here at once (else the child would never see the parent close it)."""
@@ -612,8 +614,8 @@ def _reader_main(
                 if kind == "done":
                     compared.append(comparison.result())
                     return
-                for blob in body:
-                    comparison.tick(recorded.popleft(), loads(blob))
+                for replayed in body:
+                    comparison.tick(recorded.popleft(), replayed)
         except (EOFError, OSError):
             return  # the parent went away
         except Exception as exc:  # a bug: said to the parent, which stops
@@ -1056,6 +1058,7 @@ def replay_log(
     completed = False
     # the recorded states stay with the tick source, which compares them
     tick_source = _tick_source(logs, extra, bar, reader_process, compare_topic=STATE_TOPIC)
+    thaw = _freeze_heap()
     try:
         compare = tick_source.compare
         for tick, snapshot, other in tick_source.ticks():
@@ -1100,6 +1103,7 @@ def replay_log(
         completed = True
     finally:
         tick_source.close()
+        thaw()
         if bar is not None:
             bar.finish(completed)
         if writer is not None:
@@ -1137,6 +1141,21 @@ def replay_log(
         ),
         messages_written=0 if writer is None else writer.messages,
     )
+
+
+def _freeze_heap() -> Callable[[], None]:
+    """Move the objects alive now (modules, config, the pipeline's constants) out of the
+    cyclic collector's way for the replay's loop, which allocates a few dozen containers
+    per tick and so triggers a collection every few ticks; each would otherwise traverse
+    the whole heap's young and old generations again (callgrind: about 4 % of an
+    in-process replay's instructions). Returns the undo, which thaws them again; a no-op
+    pair when the caller froze the heap itself (its freeze is left alone)."""
+    import gc
+
+    if gc.get_freeze_count():
+        return lambda: None
+    gc.freeze()
+    return gc.unfreeze
 
 
 def _tick_of(payload: bytes) -> int:
