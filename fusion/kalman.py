@@ -146,10 +146,10 @@ def update(
         raise InvalidInputError(f"update({source!r}): observation is not finite: {z!r}")
     nu: Array = z - H.dot(x)
     PHt: Array = P.dot(H.T)
-    S: Array = H.dot(PHt) + R
+    HPHt: Array = H.dot(PHt)
     S_inv: Array | None = None
-    if m == 1:  # scalar aid: no factorisation needed
-        s = S.item()
+    if m == 1:  # scalar aid: no factorisation needed (nor a 1 x 1 S)
+        s = HPHt.item() + R.item()
         if not s > 0.0:
             raise NumericalError(f"update({source!r}): innovation variance {s!r} is not > 0")
         nu0 = nu.item()
@@ -157,6 +157,7 @@ def update(
         innovation: tuple[float, ...] = (nu0,)
         innovation_variance: tuple[float, ...] = (s,)
     elif m == 2:  # closed form; PD iff the leading minors are positive
+        S: Array = HPHt + R
         (a, s01), (s10, d) = S.tolist()
         b = 0.5 * (s01 + s10)
         det = a * d - b * b
@@ -170,6 +171,7 @@ def update(
         innovation_variance = (a, d)
     else:  # Cholesky factor and its triangular inverse straight from LAPACK (numpy's
         # cholesky + inv cost ~4 us each on a 4 x 4, mostly in their Python wrappers)
+        S = HPHt + R
         L, info = _potrf(S, lower=1)
         if info == 0:
             L_inv, info = _trtri(L, lower=1)
