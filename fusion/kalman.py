@@ -132,9 +132,11 @@ def update(
         other states' covariance. The Joseph form is exact for such a suboptimal gain.
     Returns the new (x, P) and the :class:`UpdateStatus` of this update.
 
-    Cost: every numpy call on these small arrays costs about a microsecond of overhead,
-    whatever its size, so the scalar aid (m = 1) is done with broadcast products instead
-    of 1 x 1 matrices (the same roundings: each entry is one product either way).
+    Cost: on these small arrays every numpy call costs its overhead (~0.5 us), whatever
+    its size, so the products use ``ndarray.dot`` (cheaper to call than ``@``, the same
+    BLAS routines), the scalar aid (m = 1) skips the 1 x 1 S and its inverse (K = P H^T / s:
+    the same rounding, one product per entry) and m > 2 calls LAPACK's dpotrf/dtrtri
+    directly instead of numpy's cholesky + inv wrappers.
     """
     m = z.shape[0]
     if H.shape != (m, x.shape[0]) or R.shape != (m, m):
