@@ -14,7 +14,8 @@ this process, interleaved ``--repeats`` times:
   replay's main process when the second process has a core of its own);
 - ``replay``: ``posd replay LOG`` (prefilters + filter + the bit-identity comparison with
   the recorded ``/estimate/state``), as it runs by default (reading and comparing in a
-  second process where one can be forked);
+  second process where one can be forked), with the CPU time of each of its two
+  processes;
 - ``replay_inline``: the same in one process (``reader_process=False``);
 - ``replay_out``: the default replay writing the replayed MCAP (``--out``).
 
@@ -89,6 +90,22 @@ def _time_read_process(path: Path) -> tuple[float, float, int]:
     return time.perf_counter() - started, time.process_time() - cpu, ticks
 
 
+def _replay_with_cpu(path: Path) -> tuple[Any, float, float]:
+    """``replay_log(path)`` and the CPU seconds of this (the main) process and of the
+    reader process (reaped children, ``RUSAGE_CHILDREN``: the child is joined before
+    ``replay_log`` returns) during it: the larger of the two bounds the replay's speed."""
+    import resource
+
+    from services.audit.replay import replay_log
+
+    cpu = time.process_time()
+    children = resource.getrusage(resource.RUSAGE_CHILDREN)
+    res = replay_log(path)
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    reader = (after.ru_utime + after.ru_stime) - (children.ru_utime + children.ru_stime)
+    return res, time.process_time() - cpu, reader
+
+
 def run(log_path: Path | None, minutes: float, repeats: int) -> dict[str, Any]:
     from services.audit.replay import reader_process_available, replay_log
 
@@ -103,6 +120,8 @@ def run(log_path: Path | None, minutes: float, repeats: int) -> dict[str, Any]:
         read_process_s: list[float] = []
         read_process_cpu_s: list[float] = []
         replay_s: list[float] = []
+        replay_main_cpu_s: list[float] = []
+        replay_reader_cpu_s: list[float] = []
         inline_s: list[float] = []
         out_s: list[float] = []
         identical: list[bool] = []
@@ -114,8 +133,10 @@ def run(log_path: Path | None, minutes: float, repeats: int) -> dict[str, Any]:
             wall, cpu, _ticks = _time_read_process(log_path)
             read_process_s.append(wall)
             read_process_cpu_s.append(cpu)
-            res = replay_log(log_path)
+            res, main_cpu, reader_cpu = _replay_with_cpu(log_path)
             replay_s.append(res.wall_seconds)
+            replay_main_cpu_s.append(main_cpu)
+            replay_reader_cpu_s.append(reader_cpu)
             identical.append(res.identical)
             log_seconds = res.log_seconds
             res_inline = replay_log(log_path, reader_process=False)
@@ -146,6 +167,10 @@ def run(log_path: Path | None, minutes: float, repeats: int) -> dict[str, Any]:
         "read_process_s": read_process_s,
         "read_process_cpu_s": read_process_cpu_s,
         "replay_s": replay_s,
+        "replay_main_cpu_s": replay_main_cpu_s,
+        "replay_reader_cpu_s": replay_reader_cpu_s,
+        "replay_main_cpu_us_per_tick": statistics.median(replay_main_cpu_s) * per_tick,
+        "replay_reader_cpu_us_per_tick": statistics.median(replay_reader_cpu_s) * per_tick,
         "replay_inline_s": inline_s,
         "replay_out_s": out_s,
         "read_median_s": med_read,
@@ -201,6 +226,9 @@ def main(argv: list[str] | None = None) -> int:
         f"  replay     median {r['replay_median_s']:.2f} s: {r['replay_speedup']:.1f}x real time "
         f"({r['replay_us_per_tick']:.0f} us/tick; prefilters + filter + comparison; reader "
         f"process {'on' if r['reader_process'] else 'off'})",
+        f"  replay CPU main {r['replay_main_cpu_us_per_tick']:.0f} us/tick, reader process "
+        f"{r['replay_reader_cpu_us_per_tick']:.0f} us/tick (medians; the larger bounds the "
+        "speed on two cores)",
         f"  inline     median {r['replay_inline_median_s']:.2f} s: "
         f"{r['replay_inline_speedup']:.1f}x real time ({r['replay_inline_us_per_tick']:.0f} "
         "us/tick; the same in one process)",
