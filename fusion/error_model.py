@@ -576,7 +576,8 @@ def _zero_velocity_rows(
     """H and R of the zero-velocity update over a period of ``period_s`` seconds: the
     speed is zero (to 1 mm/s), the mean compensated gyro rate is the gyro bias and the
     mean specific force is the accelerometer bias, each to its white noise averaged over
-    the period."""
+    the period (plus a small floor). Cached per settings and dt by :func:`_tick_constants`
+    for periods of the nominal length."""
     rows: list[tuple[int, float]] = [(S.V_A, 1e-6)]
     if gyro_rows:
         rows.append((S.B_G, densities[0] ** 2 / period_s + 1e-10))
