@@ -1159,15 +1159,18 @@ def _freeze_heap() -> Callable[[], None]:
 
 
 def _tick_of(payload: bytes) -> int:
-    """The ``tick`` field of a posd JSON message without decoding the rest."""
+    """The ``tick`` field of a posd JSON message without decoding the rest: the digits
+    between ``"tick":`` and the next ``,`` (posd's encoders write it as an integer
+    followed by more fields); the whole message is decoded when they are not exactly
+    an integer's digits."""
     at = payload.find(b'"tick":')
-    if at < 0:
-        return int(decode(payload)["tick"])
-    at += 7
-    end = at
-    while payload[end] in b"-0123456789":
-        end += 1
-    return int(payload[at:end])
+    if at >= 0:
+        at += 7
+        end = payload.find(b",", at)
+        digits = payload[at:end]
+        if end > at and (digits.isdigit() or (digits[:1] == b"-" and digits[1:].isdigit())):
+            return int(digits)
+    return int(decode(payload)["tick"])
 
 
 def _wrap(angle: float) -> float:
