@@ -209,6 +209,10 @@ def test_bench_replay_figures(daemon_log: Path) -> None:
     assert r["replay_speedup"] == pytest.approx(r["log_seconds"] / r["replay_median_s"])
     assert r["meets_target"] is (r["replay_speedup"] >= r["target_speedup"])
     assert r["read_speedup"] > r["replay_speedup"] > 0
+    # each process's CPU: the main one always works; the reader only where it runs
+    assert r["replay_main_cpu_us_per_tick"] > 0
+    if r["reader_process"]:
+        assert r["replay_reader_cpu_us_per_tick"] > 0
 
 
 def test_a_rotated_continuation_file_is_named_as_such(tmp_path: Path) -> None:
