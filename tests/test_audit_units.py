@@ -13,6 +13,7 @@ import multiprocessing
 import re
 import shutil
 from pathlib import Path
+from typing import Any
 
 import pytest
 from hypothesis import given, settings
@@ -461,6 +462,44 @@ def _without_timing(res: ReplayResult) -> dict:  # type: ignore[type-arg]
     for key in ("wall_seconds", "speedup", "out"):
         doc.pop(key)
     return doc
+
+
+@pytest.mark.parametrize("share", [0, 3, 8])
+def test_the_encoding_shared_between_the_processes_compares_alike(
+    daemon_log: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, share: int
+) -> None:
+    """Whichever process encodes a replayed state (pinned here: none, 3 of 8, all in the
+    main one), the comparison is the one made in a single process, identical or not."""
+    from services.audit import replay as replay_module
+
+    root = Path(__file__).resolve().parents[1]
+    softer = re.sub(
+        r"(?m)^gyro_cutoff_hz\s*=.*$",
+        "gyro_cutoff_hz = 3.0",
+        (root / "configs" / "virtual.toml").read_text(),
+    )
+    other = tmp_path / "softer.toml"
+    other.write_text(softer)
+    encoded: list[int] = []
+    finish = replay_module._ProcessTicks.finish
+
+    def counting_finish(self: Any) -> Any:
+        encoded.append(self.encoded_here)
+        return finish(self)
+
+    monkeypatch.setattr(replay_module._ProcessTicks, "fixed_share", share)
+    monkeypatch.setattr(replay_module._ProcessTicks, "finish", counting_finish)
+    for config in (None, str(other)):
+        out = None if config is None else tmp_path / f"shared-{share}.mcap"
+        inline = replay_log(daemon_log, config_path=config, reader_process=False)
+        child = replay_log(daemon_log, config_path=config, out=out, reader_process=True)
+        assert _without_timing(inline) == _without_timing(child)
+        assert child.identical is (config is None) and child.ticks == 600
+        if config is not None:
+            assert child.deviation.max_position_m > 0
+    # every one of the 600 ticks has its state: share of each 8 were encoded in the main
+    assert encoded == [75 * share] * 2
+    assert not multiprocessing.active_children()
 
 
 def test_replay_reads_and_compares_alike_in_both_ways(daemon_log: Path, tmp_path: Path) -> None:

@@ -347,6 +347,9 @@ def _chained(
 
 READER_BATCH_TICKS = 64
 """ticks per message from the reader process (about 20 kB pickled)"""
+SHARE_STEPS = 8
+"""the steps in which the encoding of the compared states is shared between the two
+processes (:class:`_ProcessTicks`)"""
 
 
 def reader_process_available() -> bool:
@@ -431,11 +434,23 @@ class _InlineTicks:
 
 class _ProcessTicks:
     """Ticks read by a forked child (see :func:`replay_ticks`), which also compares the
-    replayed states with the recorded ones: they are sent to it pickled (cheap, unlike
-    the JSON encoding the comparison needs), and a thread of the child compares them
-    while its main thread reads on. The child keeps the recorded states of each tick
-    and pairs them with that tick's replayed ones, in order, exactly as
-    :class:`_InlineTicks` does."""
+    replayed states with the recorded ones: they are sent to it pickled, and a thread of
+    the child compares them while its main thread reads on. The child keeps the
+    recorded states of each tick and pairs them with that tick's replayed ones, in
+    order, exactly as :class:`_InlineTicks` does.
+
+    The comparison's big cost is the JSON text of each replayed state (36 float reprs,
+    ~24 us); which process pays it is balanced as the replay runs: each time this
+    process asks for the next batch of ticks, a batch already waiting means it is the
+    slower one (it hands the child one more eighth of the encoding), none waiting means
+    it waits for the child (it takes one more eighth itself: those states go to the
+    child as their encoded bytes, which it compares as they are). The result is the
+    same either way (the bytes are the ones the child would have made); only the split
+    of the work changes."""
+
+    fixed_share: int | None = None
+    """eighths of the encoding done here whatever the balance says (None: balanced); to
+    pin the split, as the tests do"""
 
     def __init__(
         self,
@@ -451,7 +466,14 @@ class _ProcessTicks:
         self._progress = progress
         self._dumps = pickle.dumps
         self._loads = pickle.loads
-        self._pending: list[list[dict[str, Any]]] = []
+        self._pending: list[Sequence[dict[str, Any] | bytes]] = []
+        encoder = encoder_for_topic(STATE_TOPIC) if compare_topic == STATE_TOPIC else None
+        self._encode = None if encoder is None else encoder.encode
+        self._share = 0
+        """eighths of the ticks whose states this process encodes (see the class)"""
+        self._states_seen = 0
+        self.encoded_here = 0
+        """replayed states encoded in this process (the rest by the child)"""
         ctx = multiprocessing.get_context("fork")
         self._conn, child_conn = ctx.Pipe(duplex=True)
         self._child = ctx.Process(
@@ -496,7 +518,15 @@ class _ProcessTicks:
 
     def ticks(self) -> Iterator[tuple[Tick, Snapshot, list[tuple[str, int, bytes]]]]:
         built = _built_tick  # the child sends rows: the objects are built here
+        poll = self._conn.poll
+        fixed = self.fixed_share
         while True:
+            if fixed is not None:
+                self._share = fixed
+            elif poll():  # the child is ahead: it can take more of the encoding
+                self._share = max(0, self._share - 1)
+            else:  # this process waits for the child: take more of it here
+                self._share = min(SHARE_STEPS, self._share + 1)
             kind, body = self._receive()
             if kind == "ticks":
                 yield from map(built, body)
@@ -509,7 +539,14 @@ class _ProcessTicks:
         # kept (the pipeline does not touch its records again) and pickled a batch at a
         # time: one pickle of 64 ticks' states shares their keys (interned strings) and
         # costs the child a third of 64 separate ones to unpickle
-        self._pending.append(replayed)
+        seen = self._states_seen
+        self._states_seen = seen + 1
+        encode = self._encode
+        if encode is not None and replayed and seen % SHARE_STEPS < self._share:
+            self.encoded_here += len(replayed)
+            self._pending.append([encode(msg) for msg in replayed])
+        else:
+            self._pending.append(replayed)
         if len(self._pending) >= READER_BATCH_TICKS:
             self._send_pending()
 
@@ -675,24 +712,33 @@ class _StateComparison:
         self.recorded: dict[int, bytes] = {}
         self.recorded_last: bytes | None = None
 
-    def tick(self, recorded: list[bytes], replayed: list[dict[str, Any]]) -> None:
+    def tick(self, recorded: list[bytes], replayed: Sequence[dict[str, Any] | bytes]) -> None:
         """``recorded``: the states recorded since the previous tick; ``replayed``: the
-        states the pipeline produced for this tick."""
+        states the pipeline produced for this tick (each a message, or its encoded
+        bytes when the replay's other process encoded it)."""
         for payload in recorded:
             # the state record carries its tick index after a fixed prefix
             self.recorded[_tick_of(payload)] = payload
             self.recorded_last = payload
         dev = self.dev
-        for msg in replayed:
-            rec = self.recorded.pop(msg["tick"], None)
+        for item in replayed:
+            if isinstance(item, bytes):
+                mine = item
+                tick = _tick_of(item)
+            else:
+                mine = None
+                tick = item["tick"]
+            rec = self.recorded.pop(tick, None)
             if rec is None:
                 dev.only_replayed += 1
                 continue
             dev.ticks_compared += 1
-            if self._encode(msg) == rec:
+            if (self._encode(item) if mine is None else mine) == rec:
                 dev.bytes_identical += 1
                 dev.bit_identical += 1
                 continue
+            # the message (from its bytes exactly: JSON's types round-trip)
+            msg: dict[str, Any] = decode(item) if isinstance(item, bytes) else item
             old = decode(rec)
             if old == msg:
                 dev.bit_identical += 1
