@@ -23,15 +23,11 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.linalg import lapack
 from scipy.stats import chi2
 
 from fusion.errors import InvalidInputError, NumericalError
 
 Array = NDArray[np.float64]
-
-_potrf = lapack.dpotrf  # (a, lower) -> (Cholesky factor, info), other triangle zeroed
-_trtri = lapack.dtrtri  # (c, lower) -> (inverse of the triangular c, info)
 
 
 @dataclass(frozen=True, slots=True)
@@ -134,9 +130,11 @@ def update(
 
     Cost: on these small arrays every numpy call costs its overhead (~0.5 us), whatever
     its size, so the products use ``ndarray.dot`` (cheaper to call than ``@``, the same
-    BLAS routines), the scalar aid (m = 1) skips the 1 x 1 S and its inverse (K = P H^T / s:
-    the same rounding, one product per entry) and m > 2 calls LAPACK's dpotrf/dtrtri
-    directly instead of numpy's cholesky + inv wrappers.
+    BLAS routines) and the scalar aid (m = 1) skips the 1 x 1 S and its inverse
+    (K = P H^T / s: the same rounding, one product per entry). m > 2 keeps numpy's
+    cholesky + inv (~8 us of wrappers on a 4 x 4): LAPACK called directly (scipy's
+    dpotrf/dtrtri, ~2 us) changes the last bits, and ``posd replay`` requires the
+    estimates of a recorded log to be bit-identical.
     """
     m = z.shape[0]
     if H.shape != (m, x.shape[0]) or R.shape != (m, m):
@@ -171,16 +169,14 @@ def update(
         n0, n1 = innovation = tuple(nu.tolist())
         nis = (d * n0 * n0 - 2.0 * b * n0 * n1 + a * n1 * n1) / det
         innovation_variance = (a, d)
-    else:  # Cholesky factor and its triangular inverse straight from LAPACK (numpy's
-        # cholesky + inv cost ~4 us each on a 4 x 4, mostly in their Python wrappers)
+    else:
         S = HPHt + R
-        L, info = _potrf(S, lower=1)
-        if info == 0:
-            L_inv, info = _trtri(L, lower=1)
-        if info != 0:
+        try:
+            L_inv = np.linalg.inv(np.linalg.cholesky(S))
+        except np.linalg.LinAlgError as exc:
             raise NumericalError(
                 f"update({source!r}): innovation covariance is not positive definite: {S!r}"
-            )
+            ) from exc
         S_inv = L_inv.T.dot(L_inv)
         w = L_inv.dot(nu)
         nis = float(w.dot(w))
