@@ -249,7 +249,10 @@ class McapLog:
     ) -> Iterator[list[RawMessage]]:
         """:meth:`messages` a chunk at a time: one list per chunk (the wanted messages of
         one chunk in file order; a message outside any chunk is a list of one). Cheaper
-        per message than :meth:`messages` for a caller that loops over all of them."""
+        per message than :meth:`messages` for a caller that loops over all of them.
+
+        A closed file whose wanted topics hold less than :data:`INDEX_SHARE` of its
+        messages is read through its message index (the same batches and report)."""
         wanted = None if topics is None else set(topics)
         report = ReadReport(str(self.path), _file_size(self.path))
         self.report = report
