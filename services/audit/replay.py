@@ -217,6 +217,7 @@ def _recorded_rows(
     other: list[tuple[str, int, bytes]] = []
     extras = set(extra_topics)
     counter_topic: dict[str, bool] = {}
+    layout_values = _raw_layouts(logs)
     scan, text_of, slow_decode = scan_json, bytes.decode, decode
     roles, reasons = _ROLE_BY_VALUE, _REASON_BY_VALUE
     counter_kind, code_kind, nan = ChannelKind.COUNTER, ChannelKind.CODE, math.nan
@@ -226,41 +227,58 @@ def _recorded_rows(
                 other.append((topic, log_time, payload))
                 continue
             seen = True
-            # decode(payload), inlined: the scanner directly when it takes the whole payload
-            try:
-                text = text_of(payload, "utf-8", "surrogatepass")
-                msg, end = scan(text, 0)
-                if end != len(text):
+            is_counter = counter_topic.get(topic)
+            if is_counter is None:
+                is_counter = counter_topic[topic] = topic.startswith("/raw/counter/")
+            values_of = layout_values.get(topic)
+            fields = None if values_of is None else values_of(payload)
+            if fields is not None:  # posd's own layout: the fields in key order, exact
+                tick_index = fields[1]
+            else:
+                # decode(payload), inlined: the scanner directly when it takes the whole
+                # payload
+                try:
+                    text = text_of(payload, "utf-8", "surrogatepass")
+                    msg, end = scan(text, 0)
+                    if end != len(text):
+                        msg = slow_decode(payload)
+                except Exception:  # decode raises the exact error json.loads would
                     msg = slow_decode(payload)
-            except Exception:  # decode raises the exact error json.loads would
-                msg = slow_decode(payload)
-            tick_index = msg["tick"]
+                tick_index = msg["tick"]
             if tick_index != current and current is not None:
                 yield current, t_tick, samples, faulty, other
                 samples = {}
                 faulty = False
                 other = []
             current = tick_index
-            role_value = msg["role"]
+            if fields is not None:
+                if is_counter:
+                    t_ns, _tick, channel, role_value, raw, count, value, valid = fields[:8]
+                    t_tick = t_ns
+                else:
+                    t_ns, _tick, channel, role_value, raw, value, age_ns, valid = fields[:8]
+                    t_tick = t_ns + age_ns
+                    count = None
+                reason_value, detail = fields[8], fields[9]
+            else:
+                t_ns = msg["t_ns"]
+                if is_counter:
+                    value = msg["travel_m"]
+                    t_tick = t_ns
+                else:
+                    value = msg["value"]
+                    t_tick = t_ns + msg.get("age_ns", 0)
+                channel = msg["channel"]
+                role_value = msg["role"]
+                raw = msg["raw"]
+                valid = msg["valid"]
+                reason_value = msg["reason"]
+                count = msg.get("count") if is_counter else None
+                detail = msg.get("detail", "")
             try:
                 role = roles[role_value]
             except (KeyError, TypeError):
                 role = Role(role_value)
-            is_counter = counter_topic.get(topic)
-            if is_counter is None:
-                is_counter = counter_topic[topic] = topic.startswith("/raw/counter/")
-            if is_counter:
-                value = msg["travel_m"]
-                t_ns = msg["t_ns"]
-                t_tick = t_ns
-            else:
-                value = msg["value"]
-                t_ns = msg["t_ns"]
-                t_tick = t_ns + msg.get("age_ns", 0)
-            channel = msg["channel"]
-            raw = msg["raw"]
-            valid = msg["valid"]
-            reason_value = msg["reason"]
             try:
                 reason = reasons[reason_value]
             except (KeyError, TypeError):
@@ -276,8 +294,8 @@ def _recorded_rows(
                 t_ns,
                 valid,
                 reason,
-                msg.get("count") if is_counter else None,
-                msg.get("detail", ""),
+                count,
+                detail,
             )
     if current is not None and samples:
         yield current, t_tick, samples, faulty, other
@@ -286,6 +304,37 @@ def _recorded_rows(
             f"{logs[0].path}: the /raw/* topics hold no samples (the backend delivered no data): "
             "nothing to replay"
         )
+
+
+_COUNTER_KEYS = ("t_ns", "tick", "channel", "role", "raw", "count", "travel_m", "valid")
+_CODE_KEYS = ("t_ns", "tick", "channel", "role", "raw", "value", "age_ns", "valid")
+_TAIL_KEYS = ("reason", "detail")
+
+
+def _raw_layouts(logs: Sequence[McapLog]) -> dict[str, Callable[[bytes], Any]]:
+    """Per raw topic, the exact decoder of posd's own layout of its samples
+    (:class:`~services.audit.mcap_read.FlatLayout` of ``posd.RawCounter`` on
+    ``/raw/counter/*``, of ``posd.RawCode`` on the others), when its schema is that one
+    and the layout's keys are the ones :func:`_recorded_rows` unpacks; a payload it
+    does not match (None) is decoded as JSON. A topic without one is always JSON."""
+    from services.audit.mcap_read import raw_sample_layouts
+
+    layouts = raw_sample_layouts()
+    wanted = {
+        "posd.RawCounter": _COUNTER_KEYS + _TAIL_KEYS,
+        "posd.RawCode": _CODE_KEYS + _TAIL_KEYS,
+    }
+    found: dict[str, Callable[[bytes], Any]] = {}
+    for one in logs:
+        for topic in one.topics():
+            if not topic.startswith("/raw/") or topic == "/raw/can" or topic in found:
+                continue
+            schema = one.schema_name(topic)
+            kind = "posd.RawCounter" if topic.startswith("/raw/counter/") else "posd.RawCode"
+            layout = layouts.get(schema)
+            if schema == kind and layout is not None and layout.keys == wanted[kind]:
+                found[topic] = layout.values
+    return found
 
 
 _ROLE_BY_VALUE: dict[object, Role] = {r.value: r for r in Role}
