@@ -1,7 +1,7 @@
 """The cheap paths of the filter core and the error-model step give the textbook results.
 
-kalman.update takes shortcuts for speed (a scalar aid without 1 x 1 matrices, LAPACK's
-dpotrf/dtrtri for m > 2, consider rows zeroed in place); error_model.step caches what
+kalman.update takes shortcuts for speed (a scalar aid without 1 x 1 matrices, products by
+ndarray.dot, consider rows zeroed in place); error_model.step caches what
 depends only on the settings and dt (constant Q, zero-velocity H and R, Eq. 12's R).
 These tests hold each shortcut against a plain implementation, and the caches against
 changed settings and tick lengths. (No timings here: those are in bench.step_cost.)
