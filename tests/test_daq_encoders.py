@@ -125,8 +125,8 @@ def test_encoder_bytes_equal_the_generic_encoder(schema: str) -> None:
 
 
 COMPILED_SCHEMAS = [name for name in SCHEMAS if m.encoder_for(name).fields is not None]
-"""the schemas with a compiled encoder (the others use the generic one: lists and maps of
-floats, see daq.messages.encoder_for)"""
+"""the schemas with a compiled encoder (the others use the generic one: lists of floats,
+see daq.messages.encoder_for; /estimate/state's learning encoder is tested below)"""
 
 
 @pytest.mark.parametrize("schema", COMPILED_SCHEMAS)
@@ -156,6 +156,8 @@ def test_builder_shaped_messages_take_the_specialised_path(schema: str) -> None:
         )
 
     message = sample(spec)
+    if hasattr(enc._encode, "learned"):  # a learning encoder: see the tests below
+        return
     calls: list[Any] = []
     generic = enc._encode.__globals__["_generic"]
     enc._encode.__globals__["_generic"] = lambda msg: calls.append(msg) or generic(msg)
@@ -242,3 +244,109 @@ def test_every_record_of_a_pipeline_run_encodes_as_before() -> None:
             count += 1
     assert count > 300 * 15
     assert {t.split("/")[1] for t in encoders} >= {"raw", "sensor", "estimate", "baseline"}
+
+
+# -- the learning encoder (/estimate/state) ------------------------------------------------
+
+STATE_SPEC = m.model_fields_spec(m.StateMessage)
+
+
+def _state(**over: Any) -> dict[str, Any]:
+    msg: dict[str, Any] = {
+        "t_ns": 10,
+        "tick": 1,
+        "x_m": 1.5,
+        "y_m": -0.0,
+        "theta_rad": 0.1,
+        "speed_mps": 0.0,
+        "yaw_rate_rps": 1e-300,
+        "sensor_errors": {"gyro_bias_rps": 1e-3, "wheel%s": -2.5},
+        "covariance_diagonal": {"x": 0.25, "y": 0.25, 'q"uote': 1e300},
+        "distance_m": 12.0,
+        "pose_covariance": [0.1, 0.0, -0.0, 0.0, 0.1, 0.2, -0.0, 0.2, 3.0],
+        "at_rest": False,
+    }
+    msg.update(over)
+    return msg
+
+
+def test_the_state_encoder_learns_its_shape_and_stays_exact(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """A state of the builders' shape is compiled once for its keys and lengths; the same
+    shape again takes that template (the generic encoder is not reached), and the bytes
+    are the generic ones, negative zeros and repeated floats included."""
+    encode = m.learning_encoder(STATE_SPEC)
+    first = _state()
+    expected = m.generic_encode(first)
+    assert encode(first) == expected and len(encode.learned) == 1
+    calls: list[Any] = []
+    generic = m.generic_encode
+    monkeypatch.setattr(m, "generic_encode", lambda msg: calls.append(msg) or generic(msg))
+    again = _state(tick=2, x_m=-0.0, y_m=1.5, sensor_errors={"gyro_bias_rps": 1e-3, "wheel%s": 0.0})
+    assert encode(again) == generic(again) and calls == []
+    # another shape (a new key, a list length): learned too, up to LEARNED_SHAPES
+    other = _state(sensor_errors={"a": 1.0}, pose_covariance=[1.0])
+    assert encode(other) == generic(other) and calls == [] and len(encode.learned) == 2
+    # a value that fits no template goes to the generic encoder, errors included
+    assert encode(_state(speed_mps=None)) == generic(_state(speed_mps=None))
+    with pytest.raises(ValueError):
+        encode(_state(x_m=math.inf))
+    assert encode(first) == expected  # and back
+
+
+def test_the_state_encoder_compiles_a_bounded_number_of_shapes() -> None:
+    encode = m.learning_encoder(STATE_SPEC)
+    for k in range(m.LEARNED_SHAPES + 3):
+        msg = _state(pose_covariance=[0.5] * k)
+        assert encode(msg) == m.generic_encode(msg)
+    assert len(encode.learned) == m.LEARNED_SHAPES
+
+
+def test_the_float_memo_is_exact_across_a_stream_and_its_clearing(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    monkeypatch.setattr(m, "FLOAT_MEMO_SIZE", 8)  # compiled below: clears every few states
+    encode = m.learning_encoder(STATE_SPEC)
+    values = [0.0, -0.0, 1.0, -1.0, 0.1, 1e-310, 5e-324, 2.0**53, 1.7976931348623157e308]
+    for k in range(60):
+        a, b, c = values[k % 9], values[(k * 5) % 9], values[(k * 7 + 1) % 9]
+        msg = _state(
+            tick=k,
+            x_m=a,
+            y_m=b,
+            sensor_errors={"gyro_bias_rps": c, "wheel%s": a},
+            pose_covariance=[a, b, c, c, b, a, 0.0, -0.0, float(k)],
+        )
+        assert encode(msg) == m.generic_encode(msg), msg
+    assert len(encode.memo) <= 8 + 20  # cleared when over its size, before a state
+
+
+@settings(max_examples=150, deadline=None)
+@given(
+    st.lists(
+        st.tuples(
+            st.sampled_from([0.0, -0.0, 0.5, -0.5, 1e-300, 3.0]),
+            st.one_of(FLOATS, st.none()),
+            st.booleans(),
+        ),
+        min_size=1,
+        max_size=12,
+    )
+)
+def test_a_stream_of_states_encodes_as_the_generic_encoder(
+    stream: list[tuple[float, float | None, bool]],
+) -> None:
+    """Stateful (the memo): every state of a stream, repeats and signed zeros among
+    them, NaN and inf now and then, gives the generic encoder's outcome."""
+    encode = m.learning_encoder(STATE_SPEC)
+    for common, anything, rest in stream:
+        msg = _state(
+            x_m=common,
+            y_m=anything,
+            speed_mps=common,
+            sensor_errors={"gyro_bias_rps": common, "wheel%s": common},
+            pose_covariance=[common, anything, common],
+            at_rest=rest,
+        )
+        assert _outcome(encode, msg) == _outcome(m.generic_encode, msg)
