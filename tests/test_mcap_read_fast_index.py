@@ -334,3 +334,31 @@ def test_the_daemons_raw_samples_take_their_layouts(daemon_log: Path) -> None:
         assert dict(zip(layout.keys, values, strict=True)) == json.loads(payload)
         n += 1
     assert n == 400 * len(raw)
+
+
+def test_a_log_opened_with_the_full_pass_is_read_through_its_index_too(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    messages = [(k % len(TOPICS), b'{"k":%d}' % k) for k in range(300)]
+    path = write_log(tmp_path / "x.mcap", messages)
+    monkeypatch.setattr(mcap_read, "INDEX_SHARE", 0.5)
+    log = McapLog.open(path)  # the full pass: no summary read yet
+    assert log._plan is False and log.report is not None and log.report.complete
+    calls = []
+    real = McapLog._indexed_batches
+
+    def spy(self: McapLog, *args: Any) -> Any:
+        calls.append(1)
+        return real(self, *args)
+
+    monkeypatch.setattr(McapLog, "_indexed_batches", spy)
+    got = [m for b in log.message_batches(["/raw/a"]) for m in b]
+    assert calls and isinstance(log._plan, _IndexPlan) and len(got) == 60
+    # a file the full pass found torn is not asked for a summary
+    data = path.read_bytes()
+    torn = tmp_path / "torn.mcap"
+    torn.write_bytes(data[: len(data) - 40])
+    torn_log = McapLog.open(torn)
+    monkeypatch.setattr(mcap_read, "_load_plan", lambda p: pytest.fail("summary looked for"))
+    assert len([m for b in torn_log.message_batches(["/raw/a"]) for m in b]) == 60
+    assert torn_log._plan is None and len(calls) == 1

@@ -254,6 +254,7 @@ class McapLog:
         A closed file whose wanted topics hold less than :data:`INDEX_SHARE` of its
         messages is read through its message index (the same batches and report)."""
         wanted = None if topics is None else set(topics)
+        torn = self.report is not None and not self.report.complete  # by a pass before
         report = ReadReport(str(self.path), _file_size(self.path))
         self.report = report
         selected: dict[int, str] = {}
@@ -265,7 +266,7 @@ class McapLog:
 
         for ch in self.channels.values():
             on_channel(ch)
-        plan = self._usable_plan(selected) if wanted else None
+        plan = self._usable_plan(selected, torn) if wanted else None
         if plan is not None:
             yield from self._indexed_batches(plan, selected, on_channel, report, progress)
             return
@@ -327,13 +328,12 @@ class McapLog:
 
     # -- the index path ---------------------------------------------------------------
 
-    def _usable_plan(self, selected: dict[int, str]) -> _IndexPlan | None:
+    def _usable_plan(self, selected: dict[int, str], torn: bool = False) -> _IndexPlan | None:
         """The index plan if it pays for these channels (:data:`INDEX_SHARE`), else None
-        (also for a file without one, or one known to be torn)."""
+        (also for a file without one). ``torn``: a pass before found the file torn (then
+        no summary is looked for)."""
         if self._plan is False:
-            self._plan = None
-            if self.report is None or self.report.complete:
-                self._plan = _load_plan(self.path)
+            self._plan = None if torn else _load_plan(self.path)
         plan = self._plan
         if not isinstance(plan, _IndexPlan) or not selected:
             return None
