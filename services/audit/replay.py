@@ -252,14 +252,15 @@ def _recorded_rows(
                 other = []
             current = tick_index
             if fields is not None:
-                if is_counter:
-                    t_ns, _tick, channel, role_value, raw, count, value, valid = fields[:8]
+                if is_counter:  # _COUNTER_KEYS + _TAIL_KEYS, in order
+                    (t_ns, _tick, channel, role_value, raw, count, value, valid,
+                     reason_value, detail) = fields  # fmt: skip
                     t_tick = t_ns
-                else:
-                    t_ns, _tick, channel, role_value, raw, value, age_ns, valid = fields[:8]
+                else:  # _CODE_KEYS + _TAIL_KEYS
+                    (t_ns, _tick, channel, role_value, raw, value, age_ns, valid,
+                     reason_value, detail) = fields  # fmt: skip
                     t_tick = t_ns + age_ns
                     count = None
-                reason_value, detail = fields[8], fields[9]
             else:
                 t_ns = msg["t_ns"]
                 if is_counter:
