@@ -131,18 +131,17 @@ def _time_encode(
         for topic, _t, msg in batch:
             encoders[topic](msg)
         out.append(clock() - t0)
-    # per message, by schema (a second pass, so the per-tick figure has no extra clocks;
-    # the best of 3 encodings of each message, so one preemption does not count)
-    for batch in batches[:: max(1, len(batches) // 2000)]:
+    # per message, by schema (a second pass, so the per-tick figure has no extra clocks):
+    # each message once, in the order of the run. Not the best of several encodings of
+    # one message: /estimate/state's encoder memoises the text of the floats it has seen
+    # (daq.messages.learning_encoder), so a repeat would measure the memo, not a stream;
+    # the median over every message of a schema leaves the odd preemption out.
+    for batch in batches:
         for topic, _t, msg in batch:
             enc = encoders[topic]
-            best = None
-            for _ in range(3):
-                t0 = clock()
-                enc(msg)
-                dt = clock() - t0
-                best = dt if best is None or dt < best else best
-            per_schema.setdefault(topic, []).append(best or 0)
+            t0 = clock()
+            enc(msg)
+            per_schema.setdefault(topic, []).append(clock() - t0)
     return out
 
 
@@ -299,7 +298,7 @@ def main(argv: list[str] | None = None) -> int:
         line("encode (generic JSON)", r["encode_generic"]),
         f"  {'':<26} encode speed-up {r['encode_ratio_median']:.2f}x (generic / per-schema)",
         line("write_many (thread CPU)", r["write"]),
-        "  per message (median of the best of 3, us, per-schema vs generic):",
+        "  per message (median over the run's messages in order, us, per-schema vs generic):",
     ]
     for key, s in r["encode_per_schema"].items():
         lines.append(
