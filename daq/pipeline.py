@@ -150,6 +150,11 @@ def raw_topic(channel: ChannelInfo, code_label: str) -> str:
     return f"/raw/{code_label}/{channel.name}"
 
 
+def is_raw_sample_topic(topic: str) -> bool:
+    """A ``/raw/*`` topic of samples (:func:`raw_topic`; ``/raw/can`` holds bus frames)."""
+    return topic.startswith("/raw/") and topic != "/raw/can"
+
+
 class Pipeline:
     """Per-tick processing, from a snapshot to records.
 
@@ -913,7 +918,7 @@ def snapshots_from_mcap(path: str) -> Iterator[tuple[Tick, Snapshot]]:
                 if not isinstance(record, Message):
                     continue
                 topic = channels.get(record.channel_id, "")
-                if not topic.startswith("/raw/") or topic == "/raw/can":
+                if not is_raw_sample_topic(topic):
                     continue
                 msg = json.loads(record.data)
                 tick_index = msg["tick"]

@@ -43,6 +43,7 @@ from daq.pipeline import (
     ChannelInfo,
     Pipeline,
     encoder_for_topic,
+    is_raw_sample_topic,
 )
 from daq.sampler import Tick
 from fusion.types import Pose2D, VehicleGeometry
@@ -207,7 +208,7 @@ def _recorded_rows(
     """:func:`recorded_snapshots` before the objects are built."""
     logs = [log] if isinstance(log, McapLog) else list(log)
     for one in logs:
-        if not any(t.startswith("/raw/") and t != "/raw/can" for t in one.topics()):
+        if not any(map(is_raw_sample_topic, one.topics())):
             raise AuditError(f"{one.path}: no /raw/* topics to replay from")
     seen = False
     current: int | None = None
@@ -321,17 +322,15 @@ def _raw_layouts(logs: Sequence[McapLog]) -> dict[str, Callable[[bytes], Any]]:
     from services.audit.mcap_read import raw_sample_layouts
 
     layouts = raw_sample_layouts()
-    wanted = {
-        "posd.RawCounter": _COUNTER_KEYS + _TAIL_KEYS,
-        "posd.RawCode": _CODE_KEYS + _TAIL_KEYS,
-    }
+    counter, code = m.RawCounterMessage.schema_name, m.RawCodeMessage.schema_name
+    wanted = {counter: _COUNTER_KEYS + _TAIL_KEYS, code: _CODE_KEYS + _TAIL_KEYS}
     found: dict[str, Callable[[bytes], Any]] = {}
     for one in logs:
         for topic in one.topics():
-            if not topic.startswith("/raw/") or topic == "/raw/can" or topic in found:
+            if not is_raw_sample_topic(topic) or topic in found:
                 continue
             schema = one.schema_name(topic)
-            kind = "posd.RawCounter" if topic.startswith("/raw/counter/") else "posd.RawCode"
+            kind = counter if topic.startswith("/raw/counter/") else code
             layout = layouts.get(schema)
             if schema == kind and layout is not None and layout.keys == wanted[kind]:
                 found[topic] = layout.values
@@ -380,7 +379,7 @@ def _chained(
     total = sum(log_file_size(one) for one in logs)
     done = 0
     for one in logs:
-        raw = [t for t in one.topics() if t.startswith("/raw/") and t != "/raw/can"]
+        raw = [t for t in one.topics() if is_raw_sample_topic(t)]
         base = done
 
         def step(n: int, _total: int, base: int = base) -> None:
@@ -466,8 +465,7 @@ class _InlineTicks:
         topic = self._topic
         for tick, snapshot, other in self._items:
             if topic is not None:
-                self._recorded = [p for t, _lt, p in other if t == topic]
-                other = [o for o in other if o[0] != topic]
+                self._recorded, other = _split_recorded(other, topic)
             yield tick, snapshot, other
 
     def compare(self, replayed: list[dict[str, Any]]) -> None:
@@ -621,6 +619,14 @@ class _ProcessTicks:
             self._child.join(5.0)
 
 
+def _split_recorded(
+    other: list[tuple[str, int, bytes]], topic: str
+) -> tuple[list[bytes], list[tuple[str, int, bytes]]]:
+    """A tick's other messages split into the payloads on ``topic`` (the recorded states
+    the comparison keeps) and the rest (what the replay passes on)."""
+    return [p for t, _lt, p in other if t == topic], [o for o in other if o[0] != topic]
+
+
 def _tick_source(
     logs: Sequence[McapLog],
     extra_topics: tuple[str, ...],
@@ -716,8 +722,8 @@ def _reader_main(
             for row in _recorded_rows(logs, extra_topics, on_progress if with_progress else None):
                 if compare_topic is not None:
                     index, t_tick, fields_by_role, faulty, other = row
-                    recorded.append([p for t, _lt, p in other if t == compare_topic])
-                    other = [o for o in other if o[0] != compare_topic]
+                    states, other = _split_recorded(other, compare_topic)
+                    recorded.append(states)
                     row = (index, t_tick, fields_by_role, faulty, other)
                 batch.append(row)
                 if len(batch) >= READER_BATCH_TICKS:
