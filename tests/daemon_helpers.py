@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 import os
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -38,6 +39,16 @@ def run_posd(*args: str, timeout: float = 120.0, **env: str) -> subprocess.Compl
         timeout=timeout,
         env=posd_env(**env),
     )
+
+
+def softer_gyro_config(path: Path) -> Path:
+    """``configs/virtual.toml`` with the gyro prefilter's cutoff at 3 Hz, written to
+    ``path``: a config whose estimates differ from the recorded ones (for replay)."""
+    text = (ROOT / "configs" / "virtual.toml").read_text()
+    softer, n = re.subn(r"(?m)^gyro_cutoff_hz\s*=.*$", "gyro_cutoff_hz = 3.0", text)
+    assert n == 1
+    path.write_text(softer)
+    return path
 
 
 def only_mcap(out_dir: Path) -> Path:

@@ -19,7 +19,14 @@ from pathlib import Path
 
 import pytest
 
-from tests.daemon_helpers import POSD, ROOT, only_mcap, posd_env, run_posd
+from tests.daemon_helpers import (
+    POSD,
+    ROOT,
+    only_mcap,
+    posd_env,
+    run_posd,
+    softer_gyro_config,
+)
 from tests.mcap_helpers import read_tolerant, validate_all
 
 REALTIME_S = 3
@@ -183,11 +190,7 @@ def test_replay_with_the_recorded_config_is_bit_identical(
 def test_replay_with_another_config_writes_a_new_log_and_the_differences(
     logs: dict[str, Path], tmp_path: Path
 ) -> None:
-    text = (ROOT / "configs" / "virtual.toml").read_text()
-    softer, n = re.subn(r"(?m)^gyro_cutoff_hz\s*=.*$", "gyro_cutoff_hz = 3.0", text)
-    assert n == 1
-    other = tmp_path / "softer-gyro.toml"
-    other.write_text(softer)
+    other = softer_gyro_config(tmp_path / "softer-gyro.toml")
     new = tmp_path / "replayed.mcap"
     res_path = tmp_path / "cmp.json"
     proc = run_posd(

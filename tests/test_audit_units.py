@@ -10,7 +10,6 @@ import dataclasses
 import json
 import math
 import multiprocessing
-import re
 import shutil
 from pathlib import Path
 from typing import Any
@@ -38,6 +37,7 @@ from services.audit.replay import (
 from services.config import load_config
 from services.daemon import Daemon
 from services.sd_notify import Notifier
+from tests.daemon_helpers import softer_gyro_config
 from tests.mcap_helpers import read_tolerant
 
 
@@ -472,14 +472,7 @@ def test_the_encoding_shared_between_the_processes_compares_alike(
     main one), the comparison is the one made in a single process, identical or not."""
     from services.audit import replay as replay_module
 
-    root = Path(__file__).resolve().parents[1]
-    softer = re.sub(
-        r"(?m)^gyro_cutoff_hz\s*=.*$",
-        "gyro_cutoff_hz = 3.0",
-        (root / "configs" / "virtual.toml").read_text(),
-    )
-    other = tmp_path / "softer.toml"
-    other.write_text(softer)
+    other = softer_gyro_config(tmp_path / "softer.toml")
     encoded: list[int] = []
     finish = replay_module._ProcessTicks.finish
 
@@ -503,12 +496,7 @@ def test_the_encoding_shared_between_the_processes_compares_alike(
 
 
 def test_replay_reads_and_compares_alike_in_both_ways(daemon_log: Path, tmp_path: Path) -> None:
-    root = Path(__file__).resolve().parents[1]
-    text = (root / "configs" / "virtual.toml").read_text()
-    softer, n = re.subn(r"(?m)^gyro_cutoff_hz\s*=.*$", "gyro_cutoff_hz = 3.0", text)
-    assert n == 1
-    other = tmp_path / "softer.toml"
-    other.write_text(softer)
+    other = softer_gyro_config(tmp_path / "softer.toml")
     cut = tmp_path / "cut.mcap"
     data = daemon_log.read_bytes()
     cut.write_bytes(data[: int(len(data) * 0.6)])

@@ -75,11 +75,9 @@ def walk_and_index(
     return out[0], out[1]
 
 
-def uses_index(path: Path, topics: list[str], monkeypatch: pytest.MonkeyPatch) -> bool:
-    """Whether reading ``topics`` takes the index path (with INDEX_SHARE above 1)."""
-    monkeypatch.setattr(mcap_read, "INDEX_SHARE", 1.01)
-    log = McapLog.open(path, full_pass=False)
-    calls = []
+def spy_on_index(monkeypatch: pytest.MonkeyPatch) -> list[int]:
+    """A list that grows by one each time a read takes the index path."""
+    calls: list[int] = []
     real = McapLog._indexed_batches
 
     def spy(self: McapLog, *args: Any) -> Any:
@@ -87,6 +85,15 @@ def uses_index(path: Path, topics: list[str], monkeypatch: pytest.MonkeyPatch) -
         return real(self, *args)
 
     monkeypatch.setattr(McapLog, "_indexed_batches", spy)
+    return calls
+
+
+def uses_index(path: Path, topics: list[str], monkeypatch: pytest.MonkeyPatch) -> bool:
+    """Whether reading ``topics`` takes the index path (with INDEX_SHARE above 1)."""
+    monkeypatch.setattr(mcap_read, "INDEX_SHARE", 1.01)
+    log = McapLog.open(path, full_pass=False)
+    real = McapLog._indexed_batches
+    calls = spy_on_index(monkeypatch)
     list(log.message_batches(topics))
     monkeypatch.setattr(McapLog, "_indexed_batches", real)
     return bool(calls)
@@ -344,14 +351,7 @@ def test_a_log_opened_with_the_full_pass_is_read_through_its_index_too(
     monkeypatch.setattr(mcap_read, "INDEX_SHARE", 0.5)
     log = McapLog.open(path)  # the full pass: no summary read yet
     assert log._plan is False and log.report is not None and log.report.complete
-    calls = []
-    real = McapLog._indexed_batches
-
-    def spy(self: McapLog, *args: Any) -> Any:
-        calls.append(1)
-        return real(self, *args)
-
-    monkeypatch.setattr(McapLog, "_indexed_batches", spy)
+    calls = spy_on_index(monkeypatch)
     got = [m for b in log.message_batches(["/raw/a"]) for m in b]
     assert calls and isinstance(log._plan, _IndexPlan) and len(got) == 60
     # a file the full pass found torn is not asked for a summary
