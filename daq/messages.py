@@ -300,7 +300,8 @@ def generic_encode(message: Any) -> bytes:
 #
 # A message's shape is a FieldSpec: ("obj", ((key, spec), ...)) with leaves "int",
 # "float", "str", "bool", "int?", "float?", "str?" (None allowed), "any" (encoded
-# generically), ("list", leaf) and ("map", "float") (dict[str, float]). The compiled
+# generically), ("list", leaf), ("map", "float") (dict[str, float]) and, in the shapes
+# a learning encoder derives from a message, ("items", n, leaf) (a list of n). The compiled
 # encoder checks the shape in one pass (exact dict types and key order of the objects,
 # exact int / float / str / bool leaves, finite floats) and formats the whole message
 # with one %-format of a template whose keys are pre-encoded; floats use float.__repr__
@@ -314,7 +315,8 @@ def generic_encode(message: Any) -> bytes:
 # tick's) has a learning encoder that memoises the floats' text (learning_encoder).
 
 FieldSpec = Any
-"""("obj", ((key, spec), ...)) | leaf | ("list", leaf) | ("map", "float")"""
+"""("obj", ((key, spec), ...)) | leaf | ("list", leaf) | ("map", "float") |
+("items", n, leaf)"""
 
 _escape = json.encoder.encode_basestring_ascii
 
