@@ -364,15 +364,60 @@ class Pipeline:
             self._slots[role] = slot
         return slot
 
+    def sensor_frame(self, tick: Tick, snapshot: Snapshot) -> tuple[SensorFrame, list[Record]]:
+        """The sensor stage of :meth:`process` alone: the tick's samples checked,
+        converted and prefiltered into the :class:`SensorFrame` the estimators step
+        on, with the records of that stage (raw and ``/sensor/*`` messages, fault
+        episodes). With :meth:`process_frame` on another pipeline built alike, the two
+        stages of one tick can run in two processes (``posd replay``); together they
+        give exactly what :meth:`process` gives, but for ``/daq/timing``."""
+        records: list[Record] = []
+        t_ns = snapshot.t_ns
+        frame = self._sensor_stage(tick.index, snapshot, t_ns, t_ns + self.wall_offset_ns, records)
+        return frame, records
+
+    def process_frame(self, index: int, frame: SensorFrame) -> list[Record]:
+        """The estimate stage of :meth:`process` alone, for tick ``index``: ``frame``
+        (from :meth:`sensor_frame`) through the estimators into the estimate records,
+        with any diagnostics queued since the last tick. No truth, no ``/daq/timing``."""
+        records: list[Record] = self._pending_diagnostics
+        self._pending_diagnostics = []
+        self.stats.ticks += 1
+        self._estimate_stage(index, frame, frame.t_ns + self.wall_offset_ns, records)
+        return records
+
     def _process_snapshot(
         self, tick: Tick, snapshot: Snapshot, t_ns: int, wall_t: int, records: list[Record]
     ) -> None:
+        frame = self._sensor_stage(tick.index, snapshot, t_ns, wall_t, records)
+        self._estimate_stage(tick.index, frame, wall_t, records)
+        truth = snapshot.truth
+        if truth is not None and self.has_truth:
+            tx, ty = truth.x_m, truth.y_m
+            if self._all_records:
+                records.append(
+                    (
+                        "/truth/pose",
+                        wall_t,
+                        m.pose_in_frame(wall_t, NAV_FRAME, tx, ty, truth.theta_rad),
+                    )
+                )
+            stats = self.stats
+            if self._prev_truth is not None:
+                stats.truth_distance_m += math.hypot(
+                    tx - self._prev_truth[0], ty - self._prev_truth[1]
+                )
+            self._prev_truth = (tx, ty)
+            stats.last_truth = (tx, ty, truth.theta_rad)
+
+    def _sensor_stage(
+        self, index: int, snapshot: Snapshot, t_ns: int, wall_t: int, records: list[Record]
+    ) -> SensorFrame:
         # The hot path (100 Hz, and every tick of a replay): locals, no per-sample calls
         # on the common path, finiteness as ``v - v == 0.0`` (False for NaN and inf).
         append = records.append
         full = self._all_records
         off = self.wall_offset_ns
-        index = tick.index
         prev_t = self._prev_t_ns
         dt_s = self._period_s if prev_t is None else (t_ns - prev_t) / 1e9
         if dt_s <= 0.0:
@@ -482,26 +527,13 @@ class Pipeline:
                         },
                     )
                 )
-        result = self.estimators.step(self._frame(t_ns, dt_s, values, valid))
-        self._estimate_records(index, t_ns, wall_t, result, records)
-        truth = snapshot.truth
-        if truth is not None and self.has_truth:
-            tx, ty = truth.x_m, truth.y_m
-            if full:
-                append(
-                    (
-                        "/truth/pose",
-                        wall_t,
-                        m.pose_in_frame(wall_t, NAV_FRAME, tx, ty, truth.theta_rad),
-                    )
-                )
-            stats = self.stats
-            if self._prev_truth is not None:
-                stats.truth_distance_m += math.hypot(
-                    tx - self._prev_truth[0], ty - self._prev_truth[1]
-                )
-            self._prev_truth = (tx, ty)
-            stats.last_truth = (tx, ty, truth.theta_rad)
+        return self._frame(t_ns, dt_s, values, valid)
+
+    def _estimate_stage(
+        self, index: int, frame: SensorFrame, wall_t: int, records: list[Record]
+    ) -> None:
+        result = self.estimators.step(frame)
+        self._estimate_records(index, frame.t_ns, wall_t, result, records)
 
     def _episode(
         self, slot: _RoleSlot, sample: Sample, reason: Reason, ok: bool, detail: str, t_ns: int
