@@ -899,5 +899,3 @@ def _test_stall_from_env() -> tuple[int, float]:
         return int(read), float(seconds)
     except ValueError:
         raise ConfigFileError(f"{TEST_STALL_ENV}={text!r}: expected READ:SECONDS") from None
-
-

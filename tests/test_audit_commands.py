@@ -180,7 +180,7 @@ def test_replay_with_the_recorded_config_is_bit_identical(
     states = read_tolerant(logs[which]).decoded("/estimate/state")
     dev = res["deviation"]
     assert res["identical"] is True
-    assert dev["ticks_compared"] == dev["bit_identical"] == dev["bytes_identical"]
+    assert dev["ticks_compared"] == dev["bit_identical"]
     assert dev["ticks_compared"] >= len(states) - 1 > 100
     assert dev["only_recorded"] == 0
     assert dev["max_position_m"] == 0.0 and dev["end_point_m"] == 0.0

@@ -464,35 +464,148 @@ def _without_timing(res: ReplayResult) -> dict:  # type: ignore[type-arg]
     return doc
 
 
-@pytest.mark.parametrize("share", [0, 3, 8])
-def test_the_encoding_shared_between_the_processes_compares_alike(
-    daemon_log: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, share: int
+@pytest.mark.parametrize("normal_forms", [True, False])
+def test_the_split_replay_compares_as_one_process_does(
+    daemon_log: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, normal_forms: bool
 ) -> None:
-    """Whichever process encodes a replayed state (pinned here: none, 3 of 8, all in the
-    main one), the comparison is the one made in a single process, identical or not."""
+    """Without an output file the reader process runs the sensor stage and this one the
+    estimate stage; the states go to the child as their normal forms or (pinned off) as
+    messages. The comparison is the one made in a single process, identical or not."""
     from services.audit import replay as replay_module
 
     other = softer_gyro_config(tmp_path / "softer.toml")
-    encoded: list[int] = []
-    finish = replay_module._ProcessTicks.finish
+    split: list[bool] = []
+    frames = replay_module._ProcessTicks.frames
 
-    def counting_finish(self: Any) -> Any:
-        encoded.append(self.encoded_here)
-        return finish(self)
+    def noting_frames(self: Any) -> Any:
+        split.append(self.runs_sensor_stage)
+        return frames(self)
 
-    monkeypatch.setattr(replay_module._ProcessTicks, "fixed_share", share)
-    monkeypatch.setattr(replay_module._ProcessTicks, "finish", counting_finish)
+    monkeypatch.setattr(replay_module._ProcessTicks, "send_normal_forms", normal_forms)
+    monkeypatch.setattr(replay_module._ProcessTicks, "frames", noting_frames)
+    # another config writes a file by default (and then nothing is split): not here, so
+    # that the split also compares states that differ
+    monkeypatch.setattr(replay_module, "default_out", lambda _path: None)
     for config in (None, str(other)):
-        out = None if config is None else tmp_path / f"shared-{share}.mcap"
         inline = replay_log(daemon_log, config_path=config, reader_process=False)
-        child = replay_log(daemon_log, config_path=config, out=out, reader_process=True)
+        child = replay_log(daemon_log, config_path=config, reader_process=True)
         assert _without_timing(inline) == _without_timing(child)
         assert child.identical is (config is None) and child.ticks == 600
         if config is not None:
             assert child.deviation.max_position_m > 0
-    # every one of the 600 ticks has its state: share of each 8 were encoded in the main
-    assert encoded == [75 * share] * 2
+    assert split == [True, True]
     assert not multiprocessing.active_children()
+
+
+def _with_diagnostic(src: Path, dst: Path, after_tick: int, text: str) -> Path:
+    """``src`` rewritten with one more ``posd.hal`` /diagnostics message, ``text``, just
+    after the raw samples of tick ``after_tick``."""
+    from mcap.reader import make_reader
+    from mcap.writer import Writer
+
+    with src.open("rb") as fin, dst.open("wb") as fout:
+        reader = make_reader(fin)
+        writer = Writer(fout)
+        writer.start()
+        for md in reader.iter_metadata():
+            writer.add_metadata(md.name, md.metadata)
+        schemas: dict[int, int] = {}
+        channels: dict[int, int] = {}
+        injected = False
+        for schema, channel, msg in reader.iter_messages(log_time_order=False):
+            if schema is not None and schema.id not in schemas:
+                schemas[schema.id] = writer.register_schema(
+                    schema.name, schema.encoding, schema.data
+                )
+            if channel.id not in channels:
+                channels[channel.id] = writer.register_channel(
+                    channel.topic,
+                    channel.message_encoding,
+                    schemas.get(channel.schema_id, 0),
+                    dict(channel.metadata),
+                )
+            if channel.topic == "/diagnostics":
+                diag_channel, template = channels[channel.id], json.loads(msg.data)
+            writer.add_message(channels[channel.id], msg.log_time, msg.data, msg.publish_time)
+            if (
+                not injected
+                and channel.topic.startswith("/raw/")
+                and json.loads(msg.data).get("tick") == after_tick
+            ):
+                injected = True
+                writer.add_message(
+                    diag_channel,
+                    msg.log_time,
+                    json.dumps({**template, "name": "posd.hal", "message": text}).encode(),
+                    msg.log_time,
+                )
+        writer.finish()
+    assert injected
+    return dst
+
+
+def test_the_split_replay_resets_the_counters_where_the_daemon_did(
+    daemon_log: Path, tmp_path: Path
+) -> None:
+    """A recorded "backend reopened" makes the replay forget the counters' last travel
+    at that tick, in the reader process's sensor stage as in one process; a diagnostic
+    that says something else changes nothing."""
+    reopened = _with_diagnostic(daemon_log, tmp_path / "re.mcap", 300, "backend 'x' reopened")
+    other = _with_diagnostic(daemon_log, tmp_path / "other.mcap", 300, "backend 'x' failed")
+    inline, child = (replay_log(reopened, reader_process=p) for p in (False, True))
+    assert _without_timing(inline) == _without_timing(child)
+    # the daemon did not reset them: the travel after the reset differs from the record
+    assert not child.identical and child.deviation.max_position_m > 0
+    assert child.deviation.max_position_tick is not None
+    assert child.deviation.max_position_tick >= 300
+    assert replay_log(other, reader_process=True).identical
+    assert not multiprocessing.active_children()
+
+
+def test_normal_forms_and_same_values_are_bit_for_bit() -> None:
+    import numpy as np
+
+    from services.audit.replay import _recorded_normal_form, normal_form, same_values
+
+    msg = {"t_ns": 5, "tick": 1, "x_m": 0.1, "c": {"a": 1e-06, "b": -0.0}, "p": [1.5, 2e300]}
+    text = json.dumps(msg, separators=(",", ":")).encode()
+    assert normal_form(msg) == _recorded_normal_form(text) is not None
+    assert normal_form({**msg, "x_m": 0.1 + 2**-56}) != normal_form(msg)
+    assert normal_form({**msg, "c": {"a": 1e-06, "b": 0.0}}) != normal_form(msg)
+    assert normal_form({**msg, "t_ns": 5.0}) != normal_form(msg)
+    # none where orjson would not write the value as it is
+    assert normal_form({"a": math.nan}) is None and normal_form({"a": math.inf}) is None
+    assert normal_form({"a": None}) is None and normal_form({"a": 2**70}) is None
+    assert normal_form({"a": np.float64(1.5)}) is None
+    assert _recorded_normal_form(b'{"a": NaN}') is None
+    assert _recorded_normal_form(b'{"a": 1') is None
+    assert same_values({"a": [0.0, 1]}, {"a": [0.0, 1]})
+    assert same_values({"a": 1, "b": 2.0}, {"b": 2.0, "a": 1})  # key order aside
+    assert not same_values({"a": -0.0}, {"a": 0.0})
+    assert not same_values({"a": 1}, {"a": 1.0})
+    assert not same_values({"a": True}, {"a": 1})
+    assert same_values([math.nan], [math.nan]) and not same_values([math.nan], [1.0])
+    assert not same_values([1.0], [1.0, 2.0]) and not same_values({"a": 1}, {"b": 1})
+
+
+def test_the_state_comparison_falls_back_to_the_values() -> None:
+    from services.audit.replay import _StateComparison
+
+    state = {"t_ns": 1, "tick": 7, "x_m": 1.0, "y_m": 2.0, "theta_rad": 0.5, "z": -0.0}
+    reordered = b'{"tick":7,"t_ns":1,"x_m":1.0,"y_m":2.0,"theta_rad":0.5,"z":-0.0}'
+    cases = [
+        (json.dumps(state).encode(), True),  # spaces: another normal form, same values
+        (reordered, True),  # another key order: the same values
+        (reordered.replace(b"-0.0", b"0.0"), False),  # the sign of a zero differs
+        (reordered.replace(b"1.0", b"1"), False),  # an int for a float
+        (reordered.replace(b"2.0", b"NaN"), False),  # not read by orjson: decoded
+    ]
+    for recorded, identical in cases:
+        comparison = _StateComparison()
+        comparison.tick([recorded], [dict(state)])
+        dev = comparison.result().deviation
+        assert dev.ticks_compared == 1
+        assert dev.bit_identical == int(identical), recorded
 
 
 def test_replay_reads_and_compares_alike_in_both_ways(daemon_log: Path, tmp_path: Path) -> None:

@@ -15,9 +15,11 @@ config (the ``posd`` metadata record) or from ``--config FILE``:
   from the quaternions);
 - a ``backend reopened`` diagnostic resets the counters' last travel, as the daemon did.
 
-The replayed ``/estimate/state`` of every tick is compared with the recorded one: equal
-bytes (or, for a log written by another encoder version, equal decoded values) count as
-bit-identical; otherwise the position and heading deviation enter the max and RMS.
+The replayed ``/estimate/state`` of every tick is compared with the recorded one: the
+same keys and the same values of the same types, every float with the same bits, count
+as bit-identical (checked on :mod:`orjson`'s normal form of both, which is exact and a
+tenth of the cost of writing posd's own JSON text; :func:`normal_form`); otherwise the
+position and heading deviation enter the max and RMS.
 
 Two cores: by default the log is read, and the states compared, in a forked reader
 process (:func:`replay_ticks`, :class:`_ProcessTicks`), while this process runs the
@@ -36,6 +38,9 @@ from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Any, TypeVar
 
+from orjson import dumps as _orjson_dumps
+from orjson import loads as _orjson_loads
+
 from daq import messages as m
 from daq.pipeline import (
     RECORDS_ALL,
@@ -46,7 +51,7 @@ from daq.pipeline import (
     is_raw_sample_topic,
 )
 from daq.sampler import Tick
-from fusion.types import Pose2D, VehicleGeometry
+from fusion.types import Pose2D, SensorFrame, VehicleGeometry
 from hal.clock import WallClock
 from hal.types import ChannelKind, Reason, Role, Sample, Snapshot
 from services.audit.errors import AuditError, OutputError
@@ -369,6 +374,7 @@ def _slots_builder(cls: type[T], name: str) -> Callable[..., T]:
 _new_sample = _slots_builder(Sample, "_new_sample")
 _new_snapshot = _slots_builder(Snapshot, "_new_snapshot")
 _new_tick = _slots_builder(Tick, "_new_tick")
+_new_frame = _slots_builder(SensorFrame, "_new_frame")
 
 
 def _chained(
@@ -396,9 +402,6 @@ def _chained(
 
 READER_BATCH_TICKS = 64
 """ticks per message from the reader process (about 20 kB pickled)"""
-SHARE_STEPS = 8
-"""the steps in which the encoding of the compared states is shared between the two
-processes (:class:`_ProcessTicks`)"""
 
 
 def reader_process_available() -> bool:
@@ -449,6 +452,9 @@ def replay_ticks(
 class _InlineTicks:
     """Ticks read here, and the replayed states compared here (no second process)."""
 
+    runs_sensor_stage = False
+    """the pipeline's sensor stage runs in the caller (see :class:`_ProcessTicks`)"""
+
     def __init__(
         self,
         logs: Sequence[McapLog],
@@ -467,6 +473,9 @@ class _InlineTicks:
             if topic is not None:
                 self._recorded, other = _split_recorded(other, topic)
             yield tick, snapshot, other
+
+    def frames(self) -> Iterator[tuple[int, SensorFrame]]:
+        raise RuntimeError("the sensor stage runs in the caller: read ticks()")
 
     def compare(self, replayed: list[dict[str, Any]]) -> None:
         """The replayed states of the tick last yielded (usually one)."""
@@ -487,18 +496,24 @@ class _ProcessTicks:
     recorded states of each tick and pairs them with that tick's replayed ones, in
     order, exactly as :class:`_InlineTicks` does.
 
-    The comparison's big cost is the JSON text of each replayed state (36 float reprs,
-    ~24 us); which process pays it is balanced as the replay runs: each time this
-    process asks for the next batch of ticks, a batch already waiting means it is the
-    slower one (it hands the child one more eighth of the encoding), none waiting means
-    it waits for the child (it takes one more eighth itself: those states go to the
-    child as their encoded bytes, which it compares as they are). The result is the
-    same either way (the bytes are the ones the child would have made); only the split
-    of the work changes."""
+    Each replayed state goes as its normal form (:func:`normal_form`, made here: ~1.5
+    us, and a few bytes to pickle, where the message's dicts cost more to pickle and
+    unpickle), or as the message itself where it has none (:attr:`send_normal_forms`).
 
-    fixed_share: int | None = None
-    """eighths of the encoding done here whatever the balance says (None: balanced); to
-    pin the split, as the tests do"""
+    ``sensor_stage`` (a replay that writes no file): a factory of the replay's
+    :class:`~daq.pipeline.Pipeline` from the first tick's time. The child builds one
+    and runs its sensor stage on every tick (:meth:`Pipeline.sensor_frame`, with the
+    counter resets of the recorded ``backend reopened`` diagnostics), and sends the
+    :class:`~fusion.types.SensorFrame` of each tick (:meth:`frames`) instead of its
+    samples: this process then runs only the estimate stage
+    (:meth:`Pipeline.process_frame`). The frames are the ones the inline replay builds,
+    bit for bit (their fields are pickled exactly), so the states are too (tested); the
+    sensor stage's other records (faults, raw and ``/sensor/*`` messages) are the
+    child's and not used, as a replay that writes no file does not use them."""
+
+    send_normal_forms = True
+    """False: send every replayed state as its message (the comparison is the same; the
+    tests pin both)"""
 
     def __init__(
         self,
@@ -506,6 +521,7 @@ class _ProcessTicks:
         extra_topics: tuple[str, ...],
         progress: ProgressFn | None,
         compare_topic: str | None,
+        sensor_stage: Callable[[int], Pipeline] | None = None,
     ) -> None:
         import multiprocessing
         import pickle
@@ -514,14 +530,9 @@ class _ProcessTicks:
         self._progress = progress
         self._dumps = pickle.dumps
         self._loads = pickle.loads
-        self._pending: list[Sequence[dict[str, Any] | bytes]] = []
-        encoder = encoder_for_topic(STATE_TOPIC) if compare_topic == STATE_TOPIC else None
-        self._encode = None if encoder is None else encoder.encode
-        self._share = 0
-        """eighths of the ticks whose states this process encodes (see the class)"""
-        self._states_seen = 0
-        self.encoded_here = 0
-        """replayed states encoded in this process (the rest by the child)"""
+        self._pending: list[list[dict[str, Any] | bytes]] = []
+        self.runs_sensor_stage = sensor_stage is not None
+        """the child runs the sensor stage: read :meth:`frames`, not :meth:`ticks`"""
         ctx = multiprocessing.get_context("fork")
         self._conn, child_conn = ctx.Pipe(duplex=True)
         self._child = ctx.Process(
@@ -533,6 +544,7 @@ class _ProcessTicks:
                 extra_topics,
                 progress is not None,
                 compare_topic,
+                sensor_stage,
             ),
             name="posd-replay-reader",
             daemon=True,
@@ -565,36 +577,40 @@ class _ProcessTicks:
         return kind, body
 
     def ticks(self) -> Iterator[tuple[Tick, Snapshot, list[tuple[str, int, bytes]]]]:
+        if self.runs_sensor_stage:
+            raise RuntimeError("the reader process runs the sensor stage: read frames()")
         built = _built_tick  # the child sends rows: the objects are built here
-        poll = self._conn.poll
-        fixed = self.fixed_share
+        for body in self._batches():
+            yield from map(built, body)
+
+    def frames(self) -> Iterator[tuple[int, SensorFrame]]:
+        """``(tick index, SensorFrame)`` per tick, when the child runs the sensor stage."""
+        if not self.runs_sensor_stage:
+            raise RuntimeError("the reader process sends ticks: read ticks()")
+        new_frame = _new_frame
+        for body in self._batches():
+            for index, fields_ in body:
+                yield index, new_frame(*fields_)
+
+    def _batches(self) -> Iterator[list[Any]]:
+        """The child's batches, in order."""
         while True:
-            if fixed is not None:
-                self._share = fixed
-            elif poll():  # the child is ahead: it can take more of the encoding
-                self._share = max(0, self._share - 1)
-            else:  # this process waits for the child: take more of it here
-                self._share = min(SHARE_STEPS, self._share + 1)
             kind, body = self._receive()
             if kind == "ticks":
-                yield from map(built, body)
+                yield body
             elif kind == "end":
                 for one, report in zip(self._logs, body, strict=True):
                     one.report = report
                 return
 
     def compare(self, replayed: list[dict[str, Any]]) -> None:
-        # kept (the pipeline does not touch its records again) and pickled a batch at a
-        # time: one pickle of 64 ticks' states shares their keys (interned strings) and
-        # costs the child a third of 64 separate ones to unpickle
-        seen = self._states_seen
-        self._states_seen = seen + 1
-        encode = self._encode
-        if encode is not None and replayed and seen % SHARE_STEPS < self._share:
-            self.encoded_here += len(replayed)
-            self._pending.append([encode(msg) for msg in replayed])
+        # sent a batch of ticks at a time (one pickle of 64 ticks' states shares what
+        # they share; a message's dicts are kept: the pipeline does not touch them again)
+        if self.send_normal_forms:
+            normal = normal_form
+            self._pending.append([normal(msg) or msg for msg in replayed])
         else:
-            self._pending.append(replayed)
+            self._pending.append(list(replayed))
         if len(self._pending) >= READER_BATCH_TICKS:
             self._send_pending()
 
@@ -619,6 +635,78 @@ class _ProcessTicks:
             self._child.join(5.0)
 
 
+def _keep_recorded(
+    rows: Iterator[TickRow], topic: str, keep: Callable[[list[bytes]], None]
+) -> Iterator[TickRow]:
+    """``rows`` with each tick's payloads on ``topic`` taken out and passed to ``keep``."""
+    for index, t_tick, fields_by_role, faulty, other in rows:
+        states, other = _split_recorded(other, topic)
+        keep(states)
+        yield index, t_tick, fields_by_role, faulty, other
+
+
+def _frames(
+    rows: Iterator[TickRow], sensor_stage: Callable[[int], Pipeline]
+) -> Iterator[tuple[int, tuple[Any, ...]]]:
+    """The sensor stage of the replay on ``rows`` (in the reader process; see
+    :class:`_ProcessTicks`): ``(tick index, the SensorFrame's fields in order)`` per
+    tick, with the counters reset where the daemon reset them (:class:`_Reopenings`)."""
+    pipeline: Pipeline | None = None
+    reopenings: _Reopenings | None = None
+    for row in rows:
+        tick, snapshot, other = _built_tick(row)
+        if pipeline is None:
+            pipeline = sensor_stage(snapshot.t_ns)
+            reopenings = _Reopenings(pipeline.wall_offset_ns)
+        assert reopenings is not None
+        for topic, log_time, payload in other:
+            if topic == DIAGNOSTICS:
+                reopenings.note(log_time, decode(payload))
+        if reopenings.due(snapshot.t_ns):
+            pipeline.reset_counters()
+        f = pipeline.sensor_frame(tick, snapshot)[0]
+        yield (
+            tick.index,
+            (
+                f.t_ns,
+                f.dt_s,
+                f.d_left_m,
+                f.d_right_m,
+                f.yaw_rate_rps,
+                f.accel_x_mps2,
+                f.accel_y_mps2,
+                f.wheels_valid,
+                f.gyro_valid,
+                f.accel_valid,
+            ),
+        )
+
+
+class _Reopenings:
+    """The recorded ``backend reopened`` diagnostics (``posd.hal``): the daemon forgot
+    the counters' last travel when the device came back, so the replay resets them
+    (:meth:`Pipeline.reset_counters`) at the first tick at or after each one's time.
+    ``offset_ns``: monotonic -> wall (the diagnostics' log times are wall times)."""
+
+    def __init__(self, offset_ns: int) -> None:
+        self.offset_ns = offset_ns
+        self._times: list[int] = []
+
+    def note(self, log_time: int, diagnostic: dict[str, Any]) -> None:
+        """One recorded ``/diagnostics`` message (decoded) and its log time, ns."""
+        if diagnostic.get("name", "") == "posd.hal" and "reopened" in diagnostic.get("message", ""):
+            self._times.append(log_time)
+
+    def due(self, t_ns: int) -> bool:
+        """Whether a reset falls due at the tick at monotonic ``t_ns`` (taken once)."""
+        times = self._times
+        if not times or times[0] > t_ns + self.offset_ns:
+            return False
+        while times and times[0] <= t_ns + self.offset_ns:
+            times.pop(0)
+        return True
+
+
 def _split_recorded(
     other: list[tuple[str, int, bytes]], topic: str
 ) -> tuple[list[bytes], list[tuple[str, int, bytes]]]:
@@ -633,13 +721,15 @@ def _tick_source(
     progress: ProgressFn | None,
     process: bool | None,
     compare_topic: str | None,
+    sensor_stage: Callable[[int], Pipeline] | None = None,
 ) -> _InlineTicks | _ProcessTicks:
     """The reader process when ``process`` (None: :func:`reader_process_available`, and
-    reading here if no process can be started), else reading here."""
+    reading here if no process can be started), else reading here. ``sensor_stage``: see
+    :class:`_ProcessTicks` (not used when reading here)."""
     if process is False or (process is None and not reader_process_available()):
         return _InlineTicks(logs, extra_topics, progress, compare_topic)
     try:
-        return _ProcessTicks(logs, extra_topics, progress, compare_topic)
+        return _ProcessTicks(logs, extra_topics, progress, compare_topic, sensor_stage)
     except OSError:  # no process to be had (limits)
         if process:
             raise
@@ -653,12 +743,15 @@ def _reader_main(
     extra_topics: tuple[str, ...],
     with_progress: bool,
     compare_topic: str | None,
+    sensor_stage: Callable[[int], Pipeline] | None = None,
 ) -> None:
     """The reader process: :func:`recorded_snapshots` into ``conn`` in batches of
-    :data:`READER_BATCH_TICKS`, ``("ticks", [...], progress)``, then ``("end", reports,
-    progress)`` or ``("error", exception, progress)``; meanwhile a thread compares the
-    replayed states the parent sends (``("states", [states of a tick, ...])``, then
-    ``("done", None)``) and the answer is ``("compared", result, None)``.
+    :data:`READER_BATCH_TICKS`, ``("ticks", [...], progress)`` (rows; with
+    ``sensor_stage``, ``(tick index, SensorFrame fields)`` pairs from :func:`_frames`),
+    then ``("end", reports, progress)`` or ``("error", exception, progress)``; meanwhile
+    a thread compares the replayed states the parent sends (``("states", [states of a
+    tick, ...])``, then ``("done", None)``) and the answer is ``("compared", result,
+    None)``.
     ``parent_end``: the parent's end of the connection, inherited by the fork and closed
     here at once (else the child would never see the parent close it)."""
     import collections
@@ -716,15 +809,16 @@ def _reader_main(
 
     comparer = threading.Thread(target=compare, name="compare", daemon=True)
     comparer.start()
-    batch: list[TickRow] = []
+    batch: list[Any] = []
     try:
         try:
-            for row in _recorded_rows(logs, extra_topics, on_progress if with_progress else None):
-                if compare_topic is not None:
-                    index, t_tick, fields_by_role, faulty, other = row
-                    states, other = _split_recorded(other, compare_topic)
-                    recorded.append(states)
-                    row = (index, t_tick, fields_by_role, faulty, other)
+            rows: Iterator[TickRow] = _recorded_rows(
+                logs, extra_topics, on_progress if with_progress else None
+            )
+            if compare_topic is not None:
+                rows = _keep_recorded(rows, compare_topic, recorded.append)
+            items: Iterator[Any] = rows if sensor_stage is None else _frames(rows, sensor_stage)
+            for row in items:
                 batch.append(row)
                 if len(batch) >= READER_BATCH_TICKS:
                     send(("ticks", batch, last[0]))
@@ -755,14 +849,60 @@ class _ComparisonResult:
     recorded_last: bytes | None
 
 
+def normal_form(message: Any) -> bytes | None:
+    """A decoded JSON message's normal form: its text as :mod:`orjson` writes it
+    (compact, keys in their order, each float as the shortest text that reads back as
+    the same double, ``-0.0`` kept), so two messages have the same normal form exactly
+    when they hold the same keys in the same order and the same values of the same
+    types, bit for bit. None where there is none: a NaN or infinity (orjson writes
+    ``null`` for them, so any ``null`` is refused), an int beyond 64 bits, a type
+    orjson does not take as it is (a numpy float, a dict with other keys).
+
+    Why not posd's own JSON text: ``repr`` of 36 floats is ~20 us a state, which was
+    the largest cost of comparing a replay; orjson writes the same values in ~1.5 us
+    and reads a recorded state in ~2.5."""
+    try:
+        text: bytes = _orjson_dumps(message)
+    except TypeError:
+        return None
+    return None if b"null" in text else text
+
+
+def _recorded_normal_form(payload: bytes) -> bytes | None:
+    """:func:`normal_form` of a recorded payload's decoded value (None: orjson does not
+    read it, e.g. a NaN literal, or it has none)."""
+    try:
+        return _orjson_dumps(_orjson_loads(payload))
+    except (ValueError, TypeError):  # orjson.JSONDecodeError is a ValueError
+        return None
+
+
+def same_values(a: Any, b: Any) -> bool:
+    """Two decoded JSON values hold the same data bit for bit: the same types, floats
+    with the same bits (``-0.0`` is not ``0.0``; NaN is NaN), dicts with the same keys
+    (in any order: a log written by another encoder version may order them otherwise)
+    and lists element by element. (``==`` would take ``-0.0`` for ``0.0`` and ``1``
+    for ``1.0``.)"""
+    if type(a) is not type(b):
+        return False
+    if type(a) is float:
+        if a != a:
+            return bool(b != b)
+        return bool(a == b) and math.copysign(1.0, a) == math.copysign(1.0, b)
+    if type(a) is dict:
+        return a.keys() == b.keys() and all(same_values(v, b[k]) for k, v in a.items())
+    if type(a) is list:
+        return len(a) == len(b) and all(map(same_values, a, b))
+    return bool(a == b)
+
+
 class _StateComparison:
-    """The replayed ``/estimate/state`` of each tick against the recorded one: the
-    encoded bytes, else the decoded values, else the position and heading deviation."""
+    """The replayed ``/estimate/state`` of each tick against the recorded one: the same
+    normal form (:func:`normal_form`), else the same decoded values
+    (:func:`same_values`), both bit-identical; otherwise the position and heading
+    deviation."""
 
     def __init__(self) -> None:
-        encoder = encoder_for_topic(STATE_TOPIC)
-        assert encoder is not None
-        self._encode = encoder.encode
         self.dev = Deviation()
         self.sum_sq_pos = self.sum_sq_head = 0.0
         self.recorded: dict[int, bytes] = {}
@@ -770,33 +910,33 @@ class _StateComparison:
 
     def tick(self, recorded: list[bytes], replayed: Sequence[dict[str, Any] | bytes]) -> None:
         """``recorded``: the states recorded since the previous tick; ``replayed``: the
-        states the pipeline produced for this tick (each a message, or its encoded
-        bytes when the replay's other process encoded it)."""
+        states the pipeline produced for this tick (each a message, or its normal form
+        when the replay's other process made it)."""
         for payload in recorded:
             # the state record carries its tick index after a fixed prefix
             self.recorded[_tick_of(payload)] = payload
             self.recorded_last = payload
         dev = self.dev
         for item in replayed:
+            mine: bytes | None
             if isinstance(item, bytes):
                 mine = item
                 tick = _tick_of(item)
             else:
-                mine = None
+                mine = normal_form(item)
                 tick = item["tick"]
             rec = self.recorded.pop(tick, None)
             if rec is None:
                 dev.only_replayed += 1
                 continue
             dev.ticks_compared += 1
-            if (self._encode(item) if mine is None else mine) == rec:
-                dev.bytes_identical += 1
+            if mine is not None and mine == _recorded_normal_form(rec):
                 dev.bit_identical += 1
                 continue
-            # the message (from its bytes exactly: JSON's types round-trip)
+            # the message (from its normal form exactly: the floats read back as they were)
             msg: dict[str, Any] = decode(item) if isinstance(item, bytes) else item
             old = decode(rec)
-            if old == msg:
+            if same_values(old, msg):
                 dev.bit_identical += 1
                 continue
             err = math.hypot(msg["x_m"] - old["x_m"], msg["y_m"] - old["y_m"])
@@ -922,7 +1062,8 @@ def default_out(log_path: Path) -> Path:
 class Deviation:
     ticks_compared: int = 0
     bit_identical: int = 0
-    bytes_identical: int = 0
+    """ticks whose replayed state holds the recorded one's values bit for bit (the same
+    normal form, or the same values: :class:`_StateComparison`)"""
     only_recorded: int = 0
     """ticks with a recorded estimate but none replayed"""
     only_replayed: int = 0
@@ -1118,13 +1259,13 @@ def replay_log(
     pf = config.prefilter
     used_start: list[Pose2D] = []
 
-    def make_pipeline(first: Snapshot) -> Pipeline:
+    def make_pipeline(first_t_ns: int) -> Pipeline:
         start = config.start
-        pose = Pose2D(first.t_ns, start.x_m, start.y_m, start.theta_rad)
+        pose = Pose2D(first_t_ns, start.x_m, start.y_m, start.theta_rad)
         if recorded_start is not None and same_start:
             pose = recorded_start  # exactly the pose the daemon started from
         elif first_truth is not None:
-            pose = Pose2D(first.t_ns, first_truth.x_m, first_truth.y_m, first_truth.theta_rad)
+            pose = Pose2D(first_t_ns, first_truth.x_m, first_truth.y_m, first_truth.theta_rad)
         used_start.append(pose)
         return Pipeline(
             channels=_channels(recorded),
@@ -1152,37 +1293,60 @@ def replay_log(
     # copied into the replayed log only: not read without one
     passthrough = tuple(t for t in PASS_THROUGH if t in log.topics() and writer is not None)
     extra = (STATE_TOPIC, DIAGNOSTICS, *passthrough)
-    reopened: list[int] = []  # wall times of "backend reopened" diagnostics, ns
+    reopenings = _Reopenings(wall.offset_ns)
     replayed_last: dict[str, Any] | None = None
     ticks = 0
     first_tick = 0
     first_t = last_t = None
     completed = False
-    # the recorded states stay with the tick source, which compares them
-    tick_source = _tick_source(logs, extra, bar, reader_process, compare_topic=STATE_TOPIC)
+    # the recorded states stay with the tick source, which compares them; without an
+    # output file, a reader process also runs the pipeline's sensor stage
+    tick_source = _tick_source(
+        logs,
+        extra,
+        bar,
+        reader_process,
+        compare_topic=STATE_TOPIC,
+        sensor_stage=make_pipeline if writer is None else None,
+    )
     thaw = _freeze_heap()
     try:
         compare = tick_source.compare
-        for tick, snapshot, other in tick_source.ticks():
+        if tick_source.runs_sensor_stage:
+            for index, frame in tick_source.frames():
+                ticks += 1
+                if pipeline is None:
+                    pipeline = make_pipeline(frame.t_ns)
+                    first_t = frame.t_ns
+                    first_tick = index
+                last_t = frame.t_ns
+                states = [
+                    msg
+                    for topic, _log_time, msg in pipeline.process_frame(index, frame)
+                    if topic == STATE_TOPIC
+                ]
+                if states:
+                    replayed_last = states[-1]
+                compare(states)
+            ticks_done = True
+        else:
+            ticks_done = False
+        for tick, snapshot, other in () if ticks_done else tick_source.ticks():
             for topic, log_time, payload in other:
                 if topic == DIAGNOSTICS:
                     diag = decode(payload)
-                    name = diag.get("name", "")
-                    if name == "posd.hal" and "reopened" in diag.get("message", ""):
-                        reopened.append(log_time)
-                    if writer is not None and name not in PIPELINE_DIAGNOSTICS:
+                    reopenings.note(log_time, diag)
+                    if writer is not None and diag.get("name", "") not in PIPELINE_DIAGNOSTICS:
                         writer.write(topic, log_time, payload)
                 elif writer is not None:
                     writer.write(topic, log_time, payload)
             ticks += 1
             if pipeline is None:
-                pipeline = make_pipeline(snapshot)
+                pipeline = make_pipeline(snapshot.t_ns)
                 first_t = snapshot.t_ns
                 first_tick = tick.index
             last_t = snapshot.t_ns
-            while reopened and reopened[0] <= snapshot.t_ns + wall.offset_ns:
-                # the daemon forgot the counters' last travel when the device came back
-                reopened.pop(0)
+            if reopenings.due(snapshot.t_ns):
                 pipeline.reset_counters()
             records = pipeline.process(tick, snapshot)
             if writer is not None and ticks == 1:
