@@ -23,8 +23,10 @@ position and heading deviation enter the max and RMS.
 
 Two cores: by default the log is read, and the states compared, in a forked reader
 process (:func:`replay_ticks`, :class:`_ProcessTicks`), while this process runs the
-pipeline; ``replay_log(..., reader_process=False)`` does all of it here, with the same
-result (tested). ``python -m bench.replay`` measures both.
+pipeline; without an output file the reader process also runs the pipeline's sensor
+stage (:meth:`Pipeline.sensor_frame`) and this one only the estimate stage, which evens
+out the two processes' work. ``replay_log(..., reader_process=False)`` does all of it
+here, with the same result (tested). ``python -m bench.replay`` measures both.
 """
 
 from __future__ import annotations
