@@ -1287,7 +1287,6 @@ def replay_log(
             records=RECORDS_ALL if out_path is not None else RECORDS_STATE,
         )
 
-    pipeline: Pipeline | None = None
     writer = None
     if out_path is not None:
         writer = _ReplayWriter(out_path, log, config, source)
@@ -1314,53 +1313,21 @@ def replay_log(
     thaw = _freeze_heap()
     try:
         compare = tick_source.compare
-        if tick_source.runs_sensor_stage:
-            for index, frame in tick_source.frames():
-                ticks += 1
-                if pipeline is None:
-                    pipeline = make_pipeline(frame.t_ns)
-                    first_t = frame.t_ns
-                    first_tick = index
-                last_t = frame.t_ns
-                states = [
-                    msg
-                    for topic, _log_time, msg in pipeline.process_frame(index, frame)
-                    if topic == STATE_TOPIC
-                ]
-                if states:
-                    replayed_last = states[-1]
-                compare(states)
-            ticks_done = True
-        else:
-            ticks_done = False
-        for tick, snapshot, other in () if ticks_done else tick_source.ticks():
-            for topic, log_time, payload in other:
-                if topic == DIAGNOSTICS:
-                    diag = decode(payload)
-                    reopenings.note(log_time, diag)
-                    if writer is not None and diag.get("name", "") not in PIPELINE_DIAGNOSTICS:
-                        writer.write(topic, log_time, payload)
-                elif writer is not None:
-                    writer.write(topic, log_time, payload)
+        for index, t_ns, records in _stepped(tick_source, make_pipeline, reopenings, writer):
             ticks += 1
-            if pipeline is None:
-                pipeline = make_pipeline(snapshot.t_ns)
-                first_t = snapshot.t_ns
-                first_tick = tick.index
-            last_t = snapshot.t_ns
-            if reopenings.due(snapshot.t_ns):
-                pipeline.reset_counters()
-            records = pipeline.process(tick, snapshot)
-            if writer is not None and ticks == 1:
-                start = used_start[0]
-                wall_t = start.t_ns + wall.offset_ns
-                records.append(
-                    (
-                        "/estimate/start",
-                        wall_t,
-                        m.pose_in_frame(wall_t, "odom", start.x_m, start.y_m, start.theta_rad),
+            if ticks == 1:
+                first_t, first_tick = t_ns, index
+                if writer is not None:
+                    start = used_start[0]
+                    wall_t = start.t_ns + wall.offset_ns
+                    records.append(
+                        (
+                            "/estimate/start",
+                            wall_t,
+                            m.pose_in_frame(wall_t, "odom", start.x_m, start.y_m, start.theta_rad),
+                        )
                     )
-                )
+            last_t = t_ns
             states = [msg for topic, _log_time, msg in records if topic == STATE_TOPIC]
             if states:
                 replayed_last = states[-1]
@@ -1409,6 +1376,39 @@ def replay_log(
         ),
         messages_written=0 if writer is None else writer.messages,
     )
+
+
+def _stepped(
+    source: _InlineTicks | _ProcessTicks,
+    make_pipeline: Callable[[int], Pipeline],
+    reopenings: _Reopenings,
+    writer: _ReplayWriter | None,
+) -> Iterator[tuple[int, int, list[tuple[str, int, Any]]]]:
+    """``(tick index, tick time ns, the pipeline's records)`` per replayed tick: the
+    estimate stage on the frames of a reader process that runs the sensor stage, else
+    the whole pipeline on the ticks (the recorded diagnostics, and the pass-through
+    topics, copied to ``writer``). The pipeline is made on the first tick."""
+    pipeline: Pipeline | None = None
+    if source.runs_sensor_stage:
+        for index, frame in source.frames():
+            if pipeline is None:
+                pipeline = make_pipeline(frame.t_ns)
+            yield index, frame.t_ns, pipeline.process_frame(index, frame)
+        return
+    for tick, snapshot, other in source.ticks():
+        for topic, log_time, payload in other:
+            if topic == DIAGNOSTICS:
+                diag = decode(payload)
+                reopenings.note(log_time, diag)
+                if writer is not None and diag.get("name", "") not in PIPELINE_DIAGNOSTICS:
+                    writer.write(topic, log_time, payload)
+            elif writer is not None:
+                writer.write(topic, log_time, payload)
+        if pipeline is None:
+            pipeline = make_pipeline(snapshot.t_ns)
+        if reopenings.due(snapshot.t_ns):
+            pipeline.reset_counters()
+        yield tick.index, snapshot.t_ns, pipeline.process(tick, snapshot)
 
 
 def _freeze_heap() -> Callable[[], None]:
