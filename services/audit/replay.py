@@ -37,6 +37,7 @@ import sys
 import time
 from collections.abc import Callable, Generator, Iterator, Sequence
 from dataclasses import asdict, dataclass, field, fields
+from operator import attrgetter
 from pathlib import Path
 from typing import Any, TypeVar
 
@@ -655,6 +656,7 @@ def _frames(
     tick, with the counters reset where the daemon reset them (:class:`_Reopenings`)."""
     pipeline: Pipeline | None = None
     reopenings: _Reopenings | None = None
+    frame_fields = attrgetter(*(f.name for f in fields(SensorFrame)))  # a tuple, in order
     for row in rows:
         tick, snapshot, other = _built_tick(row)
         if pipeline is None:
@@ -666,22 +668,7 @@ def _frames(
                 reopenings.note(log_time, decode(payload))
         if reopenings.due(snapshot.t_ns):
             pipeline.reset_counters()
-        f = pipeline.sensor_frame(tick, snapshot)[0]
-        yield (
-            tick.index,
-            (
-                f.t_ns,
-                f.dt_s,
-                f.d_left_m,
-                f.d_right_m,
-                f.yaw_rate_rps,
-                f.accel_x_mps2,
-                f.accel_y_mps2,
-                f.wheels_valid,
-                f.gyro_valid,
-                f.accel_valid,
-            ),
-        )
+        yield tick.index, frame_fields(pipeline.sensor_frame(tick, snapshot)[0])
 
 
 class _Reopenings:
