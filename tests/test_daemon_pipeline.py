@@ -163,3 +163,34 @@ def test_invalid_and_stale_samples_reach_fusion_as_invalid() -> None:
     assert any("yaw_rate (gyro_z) invalid: stale" in d for d in diagnostics)
     assert any("yaw_rate (gyro_z) recovered" in d for d in diagnostics)
     assert pipeline.stats.sensor_faults == 1
+
+
+def test_the_two_stages_of_a_tick_give_what_process_gives() -> None:
+    """Pipeline.sensor_frame on one pipeline and Pipeline.process_frame on another built
+    alike (as posd replay runs them, in two processes) give process()'s records, with a
+    sensor fault on the way, but for /daq/timing and /truth/pose (which only process()
+    writes); the stats split along the same line."""
+    cfg = load_config(
+        None,
+        environ={
+            "POSD_HAL__OPTIONS__FAULTS": '[{kind = "adc_stuck", role = "yaw_rate", '
+            'start_s = 2.5, end_s = 2.8, code = "high"}]'
+        },
+    )
+    backend = create_backend(cfg.hal)
+    backend.open()
+    ticks = list(backend_ticks(backend, uniform_times(PERIOD, PERIOD, 400), PERIOD))
+    backend.close()
+    first_truth = ticks[0][1].truth
+    whole, sensor, estimate = (_virtual_pipeline(cfg, backend, first_truth) for _ in range(3))
+    for tick, snapshot in ticks:
+        expected = [
+            r for r in whole.process(tick, snapshot) if r[0] not in ("/daq/timing", "/truth/pose")
+        ]
+        frame, sensor_records = sensor.sensor_frame(tick, snapshot)
+        got = sensor_records + estimate.process_frame(tick.index, frame)
+        assert repr(got) == repr(expected), tick.index  # repr: NaN-safe, bit for bit
+    assert whole.stats.sensor_faults == sensor.stats.sensor_faults == 1
+    assert whole.stats.invalid_samples == sensor.stats.invalid_samples > 0
+    assert whole.stats.fused == estimate.stats.fused == whole.stats.ticks == 400
+    assert whole.stats.last_pose == estimate.stats.last_pose
