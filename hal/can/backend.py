@@ -70,6 +70,7 @@ from __future__ import annotations
 import asyncio
 import collections
 import contextlib
+import functools
 import logging
 import math
 import threading
@@ -1125,12 +1126,13 @@ class CanBackend(Backend):
 
     # -- daemon API ------------------------------------------------------------------
 
-    @property
+    @functools.cached_property
     def fault_counters(self) -> tuple[str, ...]:
         """The :meth:`stats` counters that mean a bus fault (the daemon reports their
         increase every second): :data:`FAULT_COUNTERS`, less ``unknown_id`` and
         ``unmapped`` on a shared bus (``shared_bus``), where such frames are other ECUs'
-        normal traffic."""
+        normal traffic. Made once (the options do not change): every undecodable frame
+        asks for it."""
         if not self.options.shared_bus:
             return FAULT_COUNTERS
         return tuple(name for name in FAULT_COUNTERS if name not in _SHARED_BUS_TRAFFIC)
