@@ -223,13 +223,18 @@ def test_an_index_entry_that_leads_nowhere_gets_the_walk_of_its_chunk(
     assert index == walk and walk[1].error == ""
 
 
+def _indexed_log(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> McapLog:
+    """A closed log of 100 messages over TOPICS, opened to be read through its index
+    (INDEX_SHARE above 1): the tests then spoil the plan it loaded."""
+    path = write_log(tmp_path / "x.mcap", [(k % len(TOPICS), b"{}") for k in range(100)])
+    monkeypatch.setattr(mcap_read, "INDEX_SHARE", 1.01)
+    return McapLog.open(path, full_pass=False)
+
+
 def test_counts_that_disagree_with_the_statistics_are_reported(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    messages = [(k % len(TOPICS), b"{}") for k in range(100)]
-    path = write_log(tmp_path / "x.mcap", messages)
-    monkeypatch.setattr(mcap_read, "INDEX_SHARE", 1.01)
-    log = McapLog.open(path, full_pass=False)
+    log = _indexed_log(tmp_path, monkeypatch)
     assert isinstance(log._plan, _IndexPlan)
     log._plan = dataclasses.replace(log._plan, message_count=log._plan.message_count + 1)
     got = [m for b in log.message_batches(["/raw/a"]) for m in b]
@@ -266,10 +271,7 @@ def test_a_chunk_with_a_bad_crc_is_refused_on_both_paths(
 def test_a_chunk_index_pointing_at_no_chunk_is_a_clear_error(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    messages = [(k % len(TOPICS), b"{}") for k in range(100)]
-    path = write_log(tmp_path / "x.mcap", messages)
-    monkeypatch.setattr(mcap_read, "INDEX_SHARE", 1.01)
-    log = McapLog.open(path, full_pass=False)
+    log = _indexed_log(tmp_path, monkeypatch)
     assert isinstance(log._plan, _IndexPlan)
     first = log._plan.chunks[0]
     moved = dataclasses.replace(first, chunk_start_offset=first.chunk_start_offset + 1)
