@@ -370,7 +370,8 @@ class Pipeline:
         on, with the records of that stage (raw and ``/sensor/*`` messages, fault
         episodes). With :meth:`process_frame` on another pipeline built alike, the two
         stages of one tick can run in two processes (``posd replay``); together they
-        give exactly what :meth:`process` gives, but for ``/daq/timing``."""
+        give exactly what :meth:`process` gives, but for ``/daq/timing`` and the truth
+        (``/truth/pose`` and the truth stats), which only :meth:`process` handles."""
         records: list[Record] = []
         t_ns = snapshot.t_ns
         frame = self._sensor_stage(tick.index, snapshot, t_ns, t_ns + self.wall_offset_ns, records)
