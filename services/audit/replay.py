@@ -688,12 +688,12 @@ class _Reopenings:
 
     def due(self, t_ns: int) -> bool:
         """Whether a reset falls due at the tick at monotonic ``t_ns`` (taken once)."""
-        times = self._times
-        if not times or times[0] > t_ns + self.offset_ns:
-            return False
-        while times and times[0] <= t_ns + self.offset_ns:
+        times, wall_t = self._times, t_ns + self.offset_ns
+        due = False
+        while times and times[0] <= wall_t:
             times.pop(0)
-        return True
+            due = True
+        return due
 
 
 def _split_recorded(
