@@ -30,6 +30,7 @@ from functools import cache
 from importlib import resources
 from typing import Any, ClassVar
 
+import msgspec
 from pydantic import BaseModel, ConfigDict, Field
 
 SCHEMA_ENCODING = "jsonschema"
@@ -239,12 +240,7 @@ class JsonEncoder:
         self.message_encoding = MESSAGE_ENCODING
         self.schema_data = json.dumps(schema, separators=(",", ":")).encode()
         self.fields = fields
-        if fields is None:
-            self._encode = generic_encode
-        elif learn:  # maps and lists of floats: compiled per shape seen, floats memoised
-            self._encode = learning_encoder(fields)
-        else:
-            self._encode = compile_encoder(fields)
+        self._encode = encode
 
     def encode(self, message: Any) -> bytes:
         """dict -> UTF-8 JSON; raises ValueError on NaN/inf (builders map them to None)
@@ -294,6 +290,15 @@ def generic_encode(message: Any) -> bytes:
     specialised encoder's bytes equal."""
     data: bytes = _dumps(message).encode()
     return data
+
+
+_msgspec_encode = msgspec.json.Encoder().encode
+
+
+def encode(message: Any) -> bytes:
+    """The JSON bytes of any message posd writes (the one codec: msgspec's C encoder).
+    Stable entry point: what the MCAP writer writes is what this returns."""
+    return _msgspec_encode(message)
 
 
 # -- specialised encoders ---------------------------------------------------------------

@@ -75,14 +75,16 @@ def test_unknown_topic_resolution(tmp_path: Path) -> None:
     assert read_tolerant(w2.files[0]).topics() == {"/x"}
 
 
-def test_nan_is_counted_not_raised(tmp_path: Path) -> None:
+def test_unencodable_is_counted_not_raised_and_nan_is_null(tmp_path: Path) -> None:
     w = McapLogWriter(tmp_path)
     w.add_channel("/count", CountingEncoder())
-    assert not w.write("/count", 1, {"i": math.nan})
+    assert not w.write("/count", 1, {"i": object()})
     assert w.write("/count", 2, {"i": 2})
+    assert w.write("/count", 3, {"i": math.nan})  # JSON has no NaN: null, as the builders
     w.close()
     assert w.stats.encode_errors == 1
-    assert [m.log_time for _t, m in read_tolerant(w.files[0]).messages] == [2]
+    back = read_tolerant(w.files[0]).messages
+    assert [(m.log_time, json.loads(m.data)["i"]) for _t, m in back] == [(2, 2), (3, None)]
 
 
 def test_rotation_by_size_and_time_files_self_contained(tmp_path: Path) -> None:
