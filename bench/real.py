@@ -677,6 +677,7 @@ def replay_check(run: Any, frames: Sequence[SensorFrame]) -> dict[str, Any]:
         wheelbase_m=vehicle["wheelbase_m"],
         track_m=vehicle["track_m"],
         accel_lever_arm_m=vehicle["accel_lever_arm_m"],
+        track_sigma_fraction=vehicle.get("track_sigma_fraction", 0.01),
     )
     poses, errors = real_daemon.replay_estimators(
         frames, run.start, geometry, config.get("fusion") or {}

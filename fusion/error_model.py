@@ -83,12 +83,15 @@ class ErrorModelParams(BaseModel):
     the filter's own output shows without any ground truth (recorded here so that the
     choice can be audited):
 
-    - ``track_sigma_fraction`` 3 % -> 1 %: with 3 % the track correction walked to +14 %
+    - the track's tolerance 3 % -> 1 %: with 3 % the track correction walked to +14 %
       of the RAV4's track (4.5 sigma, and physically impossible: the contact patches move
       by less than half a tyre width) on a nearly straight road, where the track only
       scales the tiny right-left wheel difference; the estimate then turned every curve
       wrong. A track from a spec sheet or measured between tyre centre lines is good to
-      ~1 %. On the virtual robot the change makes no difference (4.2/2.7/5.0 cm).
+      ~1 %. On the virtual robot the change makes no difference (4.2/2.7/5.0 cm). That
+      tolerance is the vehicle's, not the filter's: it moved to ``[vehicle]
+      track_sigma_fraction`` (:class:`fusion.types.VehicleGeometry`), where a skid-steer
+      states the much wider tolerance of its effective track.
     - ``lateral_aid`` off: its gyro-bias row is -v, so at highway speed it ties the gyro
       bias to the lateral accelerometer, whose bias there includes the road's bank
       angle; the filter's bias then disagreed with a sensor-only least-squares fit of the
@@ -137,14 +140,6 @@ class ErrorModelParams(BaseModel):
         le=0.5,
         allow_inf_nan=False,
         description="wheel radius tolerance, 1: +-0.25 mm on a 66 mm tyre; at most 0.5",
-    )
-    track_sigma_fraction: float = Field(
-        0.01,
-        gt=0.0,
-        le=0.5,
-        allow_inf_nan=False,
-        description="effective track tolerance, 1: a track measured between tyre centre "
-        "lines (or from a spec sheet) to ~1 %; see the class docstring; at most 0.5",
     )
     gyro_bias_sigma_rps: float = Field(
         2.0 * DEG,
@@ -619,7 +614,7 @@ def initial_state(
         P[i, i] += 0.01 * var
     P[S.EPS_R, S.EPS_R] = params.wheel_scale_sigma**2
     P[S.EPS_L, S.EPS_L] = params.wheel_scale_sigma**2
-    P[S.TRACK, S.TRACK] = (params.track_sigma_fraction * geometry.track_m) ** 2
+    P[S.TRACK, S.TRACK] = (geometry.track_sigma_fraction * geometry.track_m) ** 2
     P[S.B_G, S.B_G] = params.gyro_bias_sigma_rps**2
     P[S.S_G, S.S_G] = params.gyro_scale_sigma**2
     P[S.V_A, S.V_A] = params.initial_speed_sigma_mps**2

@@ -23,17 +23,30 @@ class VehicleGeometry:
     track_m: distance between the rear wheels' contact points, W in Eq. 1.
     accel_lever_arm_m: x position of the accelerometer in the body frame (the paper
         mounts it at the centre of the front axle, so it equals the wheelbase).
+    track_sigma_fraction: 1 sigma tolerance of ``track_m`` as a fraction of it, the
+        error model's prior on its track correction. A geometry value, not a filter
+        setting: a rolling axle's track measured between tyre centre lines (or from a
+        spec sheet) is good to ~1 % (the default); a skid-steer's *effective* track is
+        a calibration of how its wheels scrub on one surface and is known far less
+        well (its config says how well, and why).
     """
 
     wheelbase_m: float
     track_m: float
     accel_lever_arm_m: float
+    track_sigma_fraction: float = 0.01
 
     def __post_init__(self) -> None:
         for name in ("wheelbase_m", "track_m"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0.0):
                 raise InvalidInputError(f"VehicleGeometry.{name} must be > 0, got {value!r}")
+        tolerance = self.track_sigma_fraction
+        if not (math.isfinite(tolerance) and 0.0 < tolerance <= 0.5):
+            raise InvalidInputError(
+                "VehicleGeometry.track_sigma_fraction must be in (0, 0.5], got "
+                f"{tolerance!r}"
+            )
         if not math.isfinite(self.accel_lever_arm_m):
             raise InvalidInputError(
                 f"VehicleGeometry.accel_lever_arm_m must be finite, got {self.accel_lever_arm_m!r}"

@@ -92,11 +92,24 @@ class VehicleConfig(BaseModel):
         "20 m of the rear axle",
     )
 
+    track_sigma_fraction: float = Field(
+        default=0.01,
+        gt=0.0,
+        le=0.5,
+        allow_inf_nan=False,
+        description="1 sigma tolerance of track_m, as a fraction of it: ~0.01 for a rolling "
+        "axle measured between tyre centre lines; a skid-steer's effective track is known "
+        "far less well (say why in the config); at most 0.5",
+    )
+
     def geometry(self) -> VehicleGeometry:
         """The estimators' :class:`fusion.types.VehicleGeometry` of this table."""
         lever = self.wheelbase_m if self.accel_lever_arm_m is None else self.accel_lever_arm_m
         return VehicleGeometry(
-            wheelbase_m=self.wheelbase_m, track_m=self.track_m, accel_lever_arm_m=lever
+            wheelbase_m=self.wheelbase_m,
+            track_m=self.track_m,
+            accel_lever_arm_m=lever,
+            track_sigma_fraction=self.track_sigma_fraction,
         )
 
 
