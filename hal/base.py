@@ -3,7 +3,7 @@
 The model is python-can's ``can/bus.py``: the public method validates and handles
 timeouts, a backend implements one small raw read.
 
-- :class:`CounterChannel` / :class:`CodeChannel`: public :meth:`Channel.read` calls the
+- :class:`CounterChannel` / :class:`CodeChannel`: :meth:`Channel.read` calls the
   backend's ``_read_raw(timeout_s)``, turns driver failures into invalid samples with a
   reason, checks staleness, unwraps counters (:mod:`hal.counter`), checks code rails and
   the physical range, and returns a frozen :class:`hal.types.Sample`.
@@ -15,22 +15,22 @@ exception out of ``read_all``; only :class:`hal.errors.DeviceLostError` (the dev
 gone) and :class:`hal.errors.BackendClosedError` (use after close) escape. Blocking
 work stays in the backend; the daemon calls ``read_all`` from a worker thread.
 
-A backend subclass provides:
-
-- ``name`` (its registry name) and ``Options`` (a pydantic model of ``[hal.options]``),
-- ``_open()`` / ``_close()``,
-- ``_create_channel(config, calibration) -> Channel``,
-- optionally ``_begin_read(t_ns)`` (once per tick before the channel reads: latch all
-  counters at once, advance a simulator), ``_truth()`` and ``_nominal_calibration()``.
+A backend subclass provides ``name`` (its registry name), ``Options`` (a pydantic model of
+``[hal.options]``), ``_open()`` / ``_close()`` and ``_raw_reader(config)`` (the raw read of
+one channel; or ``_create_channel`` for a channel class of its own), and optionally
+``_begin_read(t_ns)`` (once per tick before the channel reads: latch all counters at once,
+advance a simulator), ``_truth()`` and ``_nominal_calibration()``.
 """
 
 from __future__ import annotations
 
 import abc
 import contextlib
+import dataclasses
 import math
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from types import TracebackType
 from typing import Any, ClassVar, Literal
@@ -53,7 +53,8 @@ from hal.errors import (
 )
 from hal.types import ChannelKind, Reason, Role, Sample, Snapshot, Truth
 
-_NAN = math.nan
+ChannelConfig = CounterChannelConfig | CodeChannelConfig
+Calibration = CounterCalibration | LinearCalibration
 
 
 @dataclass(frozen=True, slots=True)
@@ -74,6 +75,10 @@ class RawReading:
     detail: str = ""
 
 
+RawReader = Callable[[float], RawReading | None]
+"""a channel's raw read: ``read(timeout_s)``, as :meth:`Channel._read_raw`"""
+
+
 def _reason_for(exc: BaseException) -> Reason:
     if isinstance(exc, ReadTimeoutError | TimeoutError):
         return Reason.TIMEOUT
@@ -89,7 +94,7 @@ class Channel(abc.ABC):
 
     kind: ClassVar[ChannelKind]
 
-    def __init__(self, config: CounterChannelConfig | CodeChannelConfig) -> None:
+    def __init__(self, config: ChannelConfig) -> None:
         self.config = config
         self.name = config.name
         self.role = config.role
@@ -131,14 +136,14 @@ class Channel(abc.ABC):
             return self._invalid(now, Reason.STALE, "no value received yet")
         sample = self._convert(raw)
         if sample.valid and self._stale_ns is not None and now - raw.t_ns > self._stale_ns:
-            sample = self._replace(
+            sample = self._refuse(
                 sample,
                 Reason.STALE,
                 f"value is {(now - raw.t_ns) / 1e6:.1f} ms old "
                 f"(stale after {self._stale_ns / 1e6:.1f} ms)",
             )
         if sample.valid and raw.reason is not Reason.OK:
-            sample = self._replace(sample, raw.reason, raw.detail or raw.reason.value)
+            sample = self._refuse(sample, raw.reason, raw.detail or raw.reason.value)
         if not sample.valid:
             self.faults += 1
         return sample
@@ -148,22 +153,11 @@ class Channel(abc.ABC):
 
     @abc.abstractmethod
     def _invalid(self, t_ns: int, reason: Reason, detail: str) -> Sample:
-        """An invalid sample without a raw value (counts it as a fault)."""
+        """An invalid sample without a raw value."""
 
     @staticmethod
-    def _replace(sample: Sample, reason: Reason, detail: str) -> Sample:
-        return Sample(
-            channel=sample.channel,
-            role=sample.role,
-            kind=sample.kind,
-            raw=sample.raw,
-            value=sample.value,
-            t_ns=sample.t_ns,
-            valid=False,
-            reason=reason,
-            count=sample.count,
-            detail=detail,
-        )
+    def _refuse(sample: Sample, reason: Reason, detail: str) -> Sample:
+        return dataclasses.replace(sample, valid=False, reason=reason, detail=detail)
 
     def invalid_sample(self, t_ns: int, reason: Reason, detail: str) -> Sample:
         """An invalid sample for this channel without reading it (used by backends when
@@ -196,63 +190,39 @@ class CounterChannel(Channel):
             invert=config.invert,
         )
 
-    def _convert(self, raw: RawReading) -> Sample:
-        value = raw.value
-        count = self.unwrapper.count
-        if not 0 <= value < self._modulus:
-            return Sample(
-                self.name,
-                self.role,
-                ChannelKind.COUNTER,
-                value,
-                count * self.metres_per_count,
-                raw.t_ns,
-                False,
-                Reason.DECODE_ERROR,
-                count,
-                f"raw count {value} outside the {self.config.bits}-bit range "
-                f"0..{self._modulus - 1}",
-            )
-        result = self.unwrapper.update(value, raw.t_ns)
-        if result.ok:
-            return Sample(
-                self.name,
-                self.role,
-                ChannelKind.COUNTER,
-                value,
-                result.count * self.metres_per_count,
-                raw.t_ns,
-                True,
-                Reason.OK,
-                result.count,
-            )
+    def _sample(
+        self, raw: int | None, t_ns: int, reason: Reason, count: int, detail: str = ""
+    ) -> Sample:
         return Sample(
             self.name,
             self.role,
             ChannelKind.COUNTER,
-            value,
-            result.count * self.metres_per_count,
-            raw.t_ns,
-            False,
-            Reason.COUNTER_JUMP,
-            result.count,
-            result.detail,
-        )
-
-    def _invalid(self, t_ns: int, reason: Reason, detail: str) -> Sample:
-        count = self.unwrapper.count
-        return Sample(
-            self.name,
-            self.role,
-            ChannelKind.COUNTER,
-            None,
+            raw,
             count * self.metres_per_count,
             t_ns,
-            False,
+            reason is Reason.OK,
             reason,
             count,
             detail,
         )
+
+    def _convert(self, raw: RawReading) -> Sample:
+        value = raw.value
+        if not 0 <= value < self._modulus:
+            return self._sample(
+                value,
+                raw.t_ns,
+                Reason.DECODE_ERROR,
+                self.unwrapper.count,
+                f"raw count {value} outside the {self.config.bits}-bit range "
+                f"0..{self._modulus - 1}",
+            )
+        result = self.unwrapper.update(value, raw.t_ns)
+        reason = Reason.OK if result.ok else Reason.COUNTER_JUMP
+        return self._sample(value, raw.t_ns, reason, result.count, result.detail)
+
+    def _invalid(self, t_ns: int, reason: Reason, detail: str) -> Sample:
+        return self._sample(None, t_ns, reason, self.unwrapper.count, detail)
 
 
 _NEVER_NS = 1 << 62
@@ -287,13 +257,29 @@ class CodeChannel(Channel):
     def to_physical(self, code: int) -> float:
         return code * self._scale + self._offset
 
+    def _sample(
+        self, code: int | None, value: float, t_ns: int, reason: Reason, detail: str = ""
+    ) -> Sample:
+        return Sample(
+            self.name,
+            self.role,
+            ChannelKind.CODE,
+            code,
+            value,
+            t_ns,
+            reason is Reason.OK,
+            reason,
+            None,
+            detail,
+        )
+
     def _convert(self, raw: RawReading) -> Sample:
-        code = raw.value
+        code, t_ns = raw.value, raw.t_ns
         if not self.code_min <= code <= self.code_max:
-            return self._refused(
+            return self._sample(
                 code,
-                _NAN,
-                raw.t_ns,
+                math.nan,
+                t_ns,
                 Reason.DECODE_ERROR,
                 f"code {code} outside the {self.config.bits}-bit range "
                 f"{self.code_min}..{self.code_max}",
@@ -303,51 +289,55 @@ class CodeChannel(Channel):
         # seen again after a saturated stretch is not taken for a frozen one)
         if code != self._last_code:
             self._last_code = code
-            self._last_change_ns = raw.t_ns
-        self._stuck_for_ns = raw.t_ns - self._last_change_ns
-        if (
-            self._rail_low is not None
-            and self._rail_high is not None
-            and (code <= self._rail_low or code >= self._rail_high)
-        ):
-            return self._refused(
+            self._last_change_ns = t_ns
+        self._stuck_for_ns = t_ns - self._last_change_ns
+        low, high = self._rail_low, self._rail_high
+        if low is not None and high is not None and (code <= low or code >= high):
+            return self._sample(
                 code,
                 value,
-                raw.t_ns,
+                t_ns,
                 Reason.SATURATED,
-                f"code {code} at a rail (unsaturated {self._rail_low + 1}..{self._rail_high - 1})",
+                f"code {code} at a rail (unsaturated {low + 1}..{high - 1})",
             )
         if not self._valid_min <= value <= self._valid_max:
-            return self._refused(
+            return self._sample(
                 code,
                 value,
-                raw.t_ns,
+                t_ns,
                 Reason.OUT_OF_RANGE,
                 f"{value:.6g}{self._unit} outside the valid range "
                 f"{self._valid_min:.6g}..{self._valid_max:.6g}",
             )
         if self._stuck_for_ns > self._stuck_after_ns:
-            return self._refused(
+            return self._sample(
                 code,
                 value,
-                raw.t_ns,
+                t_ns,
                 Reason.STUCK,
                 f"code {code} unchanged for {self._stuck_for_ns * 1e-9:.2f} s",
             )
-        return Sample(
-            self.name, self.role, ChannelKind.CODE, code, value, raw.t_ns, True, Reason.OK
-        )
-
-    def _refused(self, code: int, value: float, t_ns: int, reason: Reason, detail: str) -> Sample:
-        """An invalid sample that keeps its raw code (and value, where one exists)."""
-        return Sample(
-            self.name, self.role, ChannelKind.CODE, code, value, t_ns, False, reason, None, detail
-        )
+        return self._sample(code, value, t_ns, Reason.OK)
 
     def _invalid(self, t_ns: int, reason: Reason, detail: str) -> Sample:
-        return Sample(
-            self.name, self.role, ChannelKind.CODE, None, _NAN, t_ns, False, reason, None, detail
-        )
+        return self._sample(None, math.nan, t_ns, reason, detail)
+
+
+class _BoundRead:
+    """The raw read of a channel is a function its backend gave (:meth:`Backend._raw_reader`)."""
+
+    _reader: RawReader
+
+    def _read_raw(self, timeout_s: float) -> RawReading | None:
+        return self._reader(timeout_s)
+
+
+class _BoundCounterChannel(_BoundRead, CounterChannel):
+    pass
+
+
+class _BoundCodeChannel(_BoundRead, CodeChannel):
+    pass
 
 
 class NoOptions(BaseModel):
@@ -408,9 +398,10 @@ class Backend(abc.ABC):
                 self._safe_close()
                 raise DeviceError(f"backend {self.name!r}: cannot open device: {exc}") from exc
             try:
-                channels: dict[Role, Channel] = {}
-                for cfg in self.config.channels:
-                    channels[cfg.role] = self._create_channel(cfg, self._calibration_for(cfg))
+                channels = {
+                    cfg.role: self._create_channel(cfg, self._calibration_for(cfg))
+                    for cfg in self.config.channels
+                }
             except BaseException:
                 self._safe_close()
                 raise
@@ -478,20 +469,18 @@ class Backend(abc.ABC):
             start = time.perf_counter_ns()
             now = monotonic_ns() if t_ns is None else t_ns
             self.ticks += 1
-            failure: tuple[Reason, str] | None = None
             try:
                 self._begin_read(now)
             except DeviceLostError:
                 raise
             except (HalError, OSError, TimeoutError) as exc:
-                failure = (_reason_for(exc), f"{type(exc).__name__}: {exc}")
-            samples: dict[Role, Sample] = {}
-            if failure is None:
-                for role, ch in self._channels.items():
-                    samples[role] = ch.read(now)
+                reason, detail = _reason_for(exc), f"{type(exc).__name__}: {exc}"
+                samples = {
+                    role: ch.invalid_sample(now, reason, detail)
+                    for role, ch in self._channels.items()
+                }
             else:
-                for role, ch in self._channels.items():
-                    samples[role] = ch.invalid_sample(now, failure[0], failure[1])
+                samples = {role: ch.read(now) for role, ch in self._channels.items()}
             truth = self._truth() if self.has_truth else None
             self._last_truth = truth
             faults = tuple(s for s in samples.values() if not s.valid)
@@ -512,9 +501,8 @@ class Backend(abc.ABC):
 
     def exhausted(self) -> bool:
         """True once a *recorded* source (a replayed CAN log, a ROS bag) has delivered
-        its last record: nothing more will ever arrive, so the daemon ends the run and
-        says so in its summary. A live device is never exhausted (its silence is a
-        fault, reported as such). Backends that replay a recording override this."""
+        its last record: the daemon ends the run and says so. A live device is never
+        exhausted (its silence is a fault, reported as such)."""
         return False
 
     def describe(self) -> dict[str, Any]:
@@ -538,13 +526,22 @@ class Backend(abc.ABC):
     def _close(self) -> None:
         """Release the device. Called once."""
 
-    @abc.abstractmethod
-    def _create_channel(
-        self,
-        config: CounterChannelConfig | CodeChannelConfig,
-        calibration: CounterCalibration | LinearCalibration,
-    ) -> Channel:
-        """Build the channel for one configured role (after :meth:`_open`)."""
+    def _create_channel(self, config: ChannelConfig, calibration: Calibration) -> Channel:
+        """Build the channel for one configured role (after :meth:`_open`): a counter or
+        code channel whose raw read is :meth:`_raw_reader`'s."""
+        channel: _BoundCounterChannel | _BoundCodeChannel
+        if isinstance(config, CounterChannelConfig):
+            assert isinstance(calibration, CounterCalibration)
+            channel = _BoundCounterChannel(config, calibration)
+        else:
+            assert isinstance(calibration, LinearCalibration)
+            channel = _BoundCodeChannel(config, calibration)
+        channel._reader = self._raw_reader(config)
+        return channel
+
+    def _raw_reader(self, config: ChannelConfig) -> RawReader:
+        """The raw read of the channel of ``config`` (see :meth:`Channel._read_raw`)."""
+        raise NotImplementedError(f"backend {self.name!r} implements no channel reads")
 
     def _begin_read(self, t_ns: int) -> None:  # noqa: B027 - optional hook
         """Called once per tick before the channels are read (latch counters, advance a
@@ -554,16 +551,12 @@ class Backend(abc.ABC):
         """Ground truth at the current tick (only called when ``has_truth``)."""
         return None
 
-    def _nominal_calibration(
-        self, config: CounterChannelConfig | CodeChannelConfig
-    ) -> CounterCalibration | LinearCalibration | None:
+    def _nominal_calibration(self, config: ChannelConfig) -> Calibration | None:
         """A calibration for a channel whose config gives none (virtual: the simulator's
         nominal one). Default: none, so the config must give it."""
         return None
 
-    def _calibration_for(
-        self, config: CounterChannelConfig | CodeChannelConfig
-    ) -> CounterCalibration | LinearCalibration:
+    def _calibration_for(self, config: ChannelConfig) -> Calibration:
         if isinstance(config, CounterChannelConfig):
             if config.calibration is not None:
                 return config.calibration.to_calibration()

@@ -1,84 +1,47 @@
 """The CAN bridge backend (registry name ``can``): HAL channels from a python-can bus.
 
-Configuration (``[hal]`` of a posd config; see ``configs/can-mcu-*.toml`` and
-``configs/comma2k19.toml``)::
+Options: :class:`CanOptions` (``[hal.options]``; working configs in ``configs/can-*.toml``
+and ``configs/comma2k19.toml``). A channel's ``address`` is ``"MESSAGE.SIGNAL"`` of the DBC
+and its ``bits`` (and ``signed``) must equal the signal's. A code channel without a
+``[calibration]`` table is calibrated with the DBC's factor/offset times the channel option
+``unit_scale`` (km/h -> m/s: 1/3.6, deg/s -> rad/s: pi/180, a sign flip: -1); a table
+replaces it and maps the raw integer (the MCU's ADC codes, whose DBC scaling is 1). Wheel
+*speed* channels (comma2k19's WHEEL_SPEEDS) are code channels on the wheel roles in m/s; the
+daemon integrates them to distance per tick, the backend does not.
 
-    [hal]
-    backend = "can"
-    [hal.options]
-    interface = "virtual"              # any python-can interface name
-    channel = "posd-mcu"               # its channel (serial port for slcan)
-    bitrate = 500000                   # None: leave the adapter as it is
-    bus_kwargs = { receive_own_messages = false }   # passed on to can.Bus(...)
-    dbc = "package:posd_mcu.dbc"       # or a path (absolute, or relative to cwd / project)
-    time_source = "receive"            # receive | interface | frame | mcu
-    frame_time_window_s = 0.1          # interface/mcu: a frame's own time more than this
-                                       # before its receive time (or a tenth of it after)
-                                       # is a time fault, stamped with the receive time
-    [hal.options.messages.MCU_IMU]     # per-message sequence counter / MCU clock
-    sequence_signal = "SEQ"
-    timestamp_signal = "TIMESTAMP_US"
+Threading: a :class:`can.Notifier` hands each frame to a listener that checks and decodes
+it and appends it to a per-message pending queue under a lock. With an asyncio loop
+(``loop=`` given, or :meth:`CanBackend.open` called inside a running loop) the Notifier
+dispatches into that loop (its reader thread blocks in ``recv`` and uses
+``call_soon_threadsafe``); without one its own thread runs the listener. Either way
+:meth:`read_all` may be called from the loop or from the daemon's worker thread. Close the
+backend before closing its loop.
 
-    [[hal.channels]]
-    kind = "code"
-    name = "gyro_z"
-    role = "yaw_rate"
-    bits = 10                          # must equal the DBC signal's length (and sign)
-    address = "MCU_IMU.GYRO_CODE"      # MESSAGE.SIGNAL (message by name or frame ID)
-    stale_timeout_s = 0.05
-    options = { unit_scale = 1.0 }     # SI value = DBC value * unit_scale (no [calibration])
+Time: ``read_all(t_ns)`` consumes every pending frame stamped at or before ``t_ns`` and
+holds the newest (sample-and-hold: counters are cumulative, rate signals keep their value
+and age, and the base marks a value older than ``stale_timeout_s`` 'stale'); later frames
+wait for the next tick. The stamp (``time_source``): ``receive`` = ``monotonic_ns()`` when
+the listener sees the frame; ``interface`` = the driver's ``msg.timestamp`` (wall clock)
+mapped to monotonic once at open; ``frame`` = ``msg.timestamp`` as is (a replay with
+preserved timestamps, offline); ``mcu`` = the MCU's own clock signal, unwrapped and mapped
+onto the receive clock by a minimum-latency offset.
 
-Calibration of a code channel: with no ``[calibration]`` table the DBC's factor/offset is the
-channel's :class:`~hal.calibration.LinearCalibration`, times the channel option
-``unit_scale`` (km/h -> m/s: 1/3.6, deg/s -> rad/s: pi/180, a sign flip: -1). A
-``[calibration]`` table replaces it and maps the raw integer (the MCU's ADC codes, whose
-DBC scaling is 1). A counter channel needs ``metres_per_count`` (or the encoder geometry).
-
-Wheel *speed* channels (a vehicle that reports speeds, like comma2k19's WHEEL_SPEEDS) are
-code channels on the wheel roles, in m/s; the daemon integrates them to distance per tick
-(``fusion.types.SensorFrame.d_left_m``). The backend does not integrate.
-
-Threading and time alignment
-----------------------------
-Frames arrive at their own rate; a :class:`can.Notifier` delivers them to a listener that
-checks and decodes each one and appends it to a per-message pending queue (under a lock).
-With an asyncio loop (``loop=`` given, or :meth:`CanBackend.open` called from inside a
-running loop) the Notifier dispatches into that loop (``Notifier(..., loop=loop)``:
-python-can's reader thread blocks in ``recv`` and hands each frame to the loop with
-``call_soon_threadsafe``); without one, the Notifier's own thread runs the listener. Either
-way the latest-value table is guarded by a lock, so :meth:`read_all` may be called from the
-loop or from the daemon's worker thread. Close the backend before closing its loop.
-
-``read_all(t_ns)`` consumes every pending frame stamped at or before ``t_ns`` and holds the
-newest (sample-and-hold): counters are cumulative (unwrapped by the base), rate signals
-keep their value and age, and the base marks a value older than the channel's
-``stale_timeout_s`` 'stale'. Frames stamped after ``t_ns`` wait for the next tick. The stamp
-(``time_source``): ``receive`` = ``monotonic_ns()`` when the listener sees the frame;
-``interface`` = the driver's ``msg.timestamp`` (wall clock) mapped to monotonic once at
-open; ``frame`` = ``msg.timestamp`` as is (a replay with preserved timestamps, offline);
-``mcu`` = the MCU's own clock signal, unwrapped and mapped onto the receive clock by a
-minimum-latency offset.
-
-A frame's own time (``interface``, ``mcu``) is used only from ``frame_time_window_s``
-before its receive time (default 0.1 s: ten 10 ms frame periods, twice the shipped
-configs' 50 ms stale timeout) to a tenth of that after it (a frame is sampled before it
-is received: only a latency below the mapping's current minimum puts it ahead, and a
-spoofed time accepted ahead would pull the minimum-latency offset, and every later
-stamp, down by as much). Outside it the frame is stamped with its receive time, counted as a
-``time_faults`` bus fault, and (``mcu``) leaves the clock mapping alone, so a garbled or
-spoofed TIMESTAMP cannot move the samples' acquisition time (before: up to 12.7 s) nor
-the stamps of the frames after it. A real jump of the MCU's clock (a restart) is taken
-after three consecutive implausible frames of one message (counted in
-``mcu_clock_rebase``; those three are time faults). ``frame`` (a recording's own log
-clock) and ``receive`` are not checked.
+A frame's own time (``interface``, ``mcu``) is used only from ``frame_time_window_s`` before
+its receive time (0.1 s: ten frame periods, twice the shipped configs' stale timeout) to a
+tenth of that after it: a frame is sampled before it is received, and a spoofed time
+accepted ahead would pull the minimum-latency offset, and every later stamp, down by as
+much. Outside it the frame is stamped with its receive time, counted in ``time_faults`` and
+leaves the clock mapping alone, so a garbled TIMESTAMP cannot move the acquisition time
+(before: up to 12.7 s). A real jump of the MCU's clock (a restart) is taken after three
+consecutive implausible frames of one message (``mcu_clock_rebase``).
 
 Faults (counted in :meth:`CanBackend.stats`, logged, never fatal): unknown IDs, known but
 unmapped IDs, wrong DLC/length, undecodable data, remote frames, malformed serial lines
 (slcan), error frames and bus-off, sequence gaps (the affected samples are
-'sequence_gap'), duplicates, buffer overflows, bus exceptions. A bus exception or a
-bus-off closes the bus; a supervisor thread reconnects with exponential backoff while the
-samples go stale. Every received frame is kept for the daemon's ``/raw/can`` topic in a
-bounded buffer (:meth:`CanBackend.drain_frames`, overflow counted).
+'sequence_gap'), duplicates, buffer overflows, bus exceptions. A bus exception or a bus-off
+closes the bus; a supervisor thread reconnects with exponential backoff while the samples
+go stale. Every received frame is kept for the daemon's ``/raw/can`` topic in a bounded
+buffer (:meth:`CanBackend.drain_frames`, overflow counted).
 """
 
 from __future__ import annotations
@@ -92,15 +55,22 @@ import math
 import threading
 import time
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any, ClassVar, Literal
 
 import can
 from cantools.database.can import Database
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
-from hal.base import Backend, CodeChannel, CounterChannel, RawReading
-from hal.calibration import CounterCalibration, LinearCalibration
+from hal.base import (
+    Backend,
+    Calibration,
+    Channel,
+    ChannelConfig,
+    RawReader,
+    RawReading,
+)
+from hal.calibration import LinearCalibration
 from hal.can.dbc import (
     SignalSpec,
     find_message,
@@ -114,15 +84,13 @@ from hal.can.errors import BusError, CanConfigError, FrameError
 from hal.can.mcu_emulator import McuEmulator, McuFaults
 from hal.can.replay import LogReplayer
 from hal.clock import WallClock, monotonic_ns
-from hal.config import CodeChannelConfig, CounterChannelConfig, HalConfig, validate_options
+from hal.config import CounterChannelConfig, HalConfig, validate_options
 from hal.types import Reason, Truth
 
 log = logging.getLogger("hal.can")
 
 # SocketCAN error-frame classes (linux/can/error.h), carried in an error frame's ID.
-CAN_ERR_CRTL = 0x004
 CAN_ERR_BUSOFF = 0x040
-CAN_ERR_RESTARTED = 0x100
 
 REPLAY_DELIVERY_GRACE_NS = 1_000_000_000
 """timed replay: a read this long (ns, monotonic) after the replayer sent its last frame
@@ -161,9 +129,7 @@ _NOT_FAULTS = (
     "heartbeats",
     "updates_dropped",  # the drain_updates() buffer of a test or tool, not the bus
 )
-FAULT_COUNTERS: tuple[str, ...] = tuple(
-    name for name in STAT_NAMES if name not in _NOT_FAULTS
-)
+FAULT_COUNTERS: tuple[str, ...] = tuple(name for name in STAT_NAMES if name not in _NOT_FAULTS)
 """the :data:`STAT_NAMES` that mean a bus fault on a bus of posd's own"""
 _SHARED_BUS_TRAFFIC: frozenset[str] = frozenset({"unmapped", "unknown_id"})
 """the fault counters that count other nodes' normal traffic on a shared bus"""
@@ -376,7 +342,6 @@ class _MessageState:
     ts_last_recv_ns: int = 0
     ts_implausible: int = 0
     """consecutive frames whose MCU time was outside the window (3: a clock restart)"""
-    needed: set[str] = field(default_factory=set)
 
 
 class _GuardedBus(can.BusABC):
@@ -464,42 +429,6 @@ class _Listener(can.Listener):
 
     def stop(self) -> None:
         pass
-
-
-class _CanCodeChannel(CodeChannel):
-    def __init__(
-        self,
-        config: CodeChannelConfig,
-        calibration: LinearCalibration,
-        backend: CanBackend,
-        state: _MessageState,
-        signal: str,
-    ) -> None:
-        super().__init__(config, calibration)
-        self._backend = backend
-        self._state = state
-        self._signal = signal
-
-    def _read_raw(self, timeout_s: float) -> RawReading | None:
-        return self._backend._held(self._state, self._signal)
-
-
-class _CanCounterChannel(CounterChannel):
-    def __init__(
-        self,
-        config: CounterChannelConfig,
-        calibration: CounterCalibration,
-        backend: CanBackend,
-        state: _MessageState,
-        signal: str,
-    ) -> None:
-        super().__init__(config, calibration)
-        self._backend = backend
-        self._state = state
-        self._signal = signal
-
-    def _read_raw(self, timeout_s: float) -> RawReading | None:
-        return self._backend._held(self._state, self._signal)
 
 
 class CanBackend(Backend):
@@ -604,7 +533,6 @@ class CanBackend(Backend):
                 self._states[spec.frame_id] = state
             binding = _Binding(cfg.name, cfg.role.value, spec, None)
             state.bindings.append(binding)
-            state.needed.add(spec.signal)
             self._channel_state[cfg.name] = (state, binding)
         emulated = self.options.mcu_emulator
         if emulated is not None:
@@ -639,9 +567,7 @@ class CanBackend(Backend):
                     )
 
     @staticmethod
-    def _check_width(
-        where: str, cfg: CounterChannelConfig | CodeChannelConfig, spec: SignalSpec
-    ) -> None:
+    def _check_width(where: str, cfg: ChannelConfig, spec: SignalSpec) -> None:
         signed = getattr(cfg, "signed", False)
         if cfg.bits != spec.bits or signed != spec.signed:
             raise CanConfigError(
@@ -675,9 +601,7 @@ class CanBackend(Backend):
             pending=collections.deque(),
         )
 
-    def _nominal_calibration(
-        self, config: CounterChannelConfig | CodeChannelConfig
-    ) -> CounterCalibration | LinearCalibration | None:
+    def _nominal_calibration(self, config: ChannelConfig) -> Calibration | None:
         if isinstance(config, CounterChannelConfig):
             return None
         _, binding = self._channel_state[config.name]
@@ -690,19 +614,17 @@ class CanBackend(Backend):
             unit=ch_options.unit if ch_options.unit is not None else spec.unit,
         )
 
-    def _create_channel(
-        self,
-        config: CounterChannelConfig | CodeChannelConfig,
-        calibration: CounterCalibration | LinearCalibration,
-    ) -> CodeChannel | CounterChannel:
+    def _create_channel(self, config: ChannelConfig, calibration: Calibration) -> Channel:
+        if isinstance(calibration, LinearCalibration):
+            _, binding = self._channel_state[config.name]
+            with self._table_lock:
+                binding.calibration = calibration  # drain_updates() values
+        return super()._create_channel(config, calibration)
+
+    def _raw_reader(self, config: ChannelConfig) -> RawReader:
         state, binding = self._channel_state[config.name]
-        if isinstance(config, CounterChannelConfig):
-            assert isinstance(calibration, CounterCalibration)
-            return _CanCounterChannel(config, calibration, self, state, binding.spec.signal)
-        assert isinstance(calibration, LinearCalibration)
-        with self._table_lock:
-            binding.calibration = calibration
-        return _CanCodeChannel(config, calibration, self, state, binding.spec.signal)
+        signal = binding.spec.signal
+        return lambda timeout_s: self._held(state, signal)
 
     # -- lifecycle -------------------------------------------------------------------
 
@@ -740,19 +662,16 @@ class CanBackend(Backend):
 
     def _prepare_emulator(self, options: CanMcuEmulatorOptions) -> None:
         from hal.virtual.params import SimulatorParams
-        from hal.virtual.scenario import load_scenarios, paper_scenarios
+        from hal.virtual.scenario import find_scenario
         from hal.virtual.simulator import VirtualRobot
 
-        if options.scenarios_file is not None:
-            scenarios = load_scenarios(resolve_data_path(options.scenarios_file, "scenarios"))
-        else:
-            scenarios = paper_scenarios()
-        name = options.scenario or next(iter(scenarios))
-        if name not in scenarios:
-            raise CanConfigError(
-                f"hal.options.mcu_emulator.scenario = {name!r}: not one of {sorted(scenarios)}"
-            )
-        source = VirtualRobot(SimulatorParams(), scenarios[name], options.seed)
+        path = options.scenarios_file
+        scenario = find_scenario(
+            options.scenario,
+            None if path is None else resolve_data_path(path, "scenarios"),
+            "hal.options.mcu_emulator.scenario",
+        )
+        source = VirtualRobot(SimulatorParams(), scenario, options.seed)
         channel = str(self.options.channel)
         sink: Callable[[can.Message], None]
         if self.options.interface == "slcan":
@@ -899,17 +818,14 @@ class CanBackend(Backend):
         self._disconnect()
         self._stop_emulator()
 
-    def _bus_kwargs(self) -> dict[str, Any]:
-        kwargs: dict[str, Any] = {"interface": self.options.interface}
-        if self.options.channel is not None:
-            kwargs["channel"] = self.options.channel
-        if self.options.bitrate is not None:
-            kwargs["bitrate"] = self.options.bitrate
-        kwargs.update(self.options.bus_kwargs)
-        return kwargs
-
     def _connect(self) -> None:
-        kwargs = self._bus_kwargs()
+        options = self.options
+        kwargs: dict[str, Any] = {"interface": options.interface}
+        if options.channel is not None:
+            kwargs["channel"] = options.channel
+        if options.bitrate is not None:
+            kwargs["bitrate"] = options.bitrate
+        kwargs.update(options.bus_kwargs)
         try:
             inner = can.Bus(**kwargs)
         except Exception as exc:  # CanError, OSError, serial errors, ValueError ...
@@ -1277,12 +1193,6 @@ class CanBackend(Backend):
             updates = list(self._updates)
             self._updates.clear()
         return updates
-
-    def heartbeat(self) -> tuple[dict[str, int], int | None]:
-        """The last heartbeat message's raw signals and when it arrived (monotonic ns;
-        None before the first)."""
-        with self._table_lock:
-            return dict(self._heartbeat), self._heartbeat_ns
 
     @property
     def bus_connected(self) -> bool:

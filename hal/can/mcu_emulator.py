@@ -98,11 +98,10 @@ class McuStats:
 def default_robot(seed: int = 0, scenario_name: str | None = None) -> RawSource:
     """The simulator on one of the paper's scenarios (the first by default)."""
     from hal.virtual.params import SimulatorParams
-    from hal.virtual.scenario import paper_scenarios
+    from hal.virtual.scenario import find_scenario
     from hal.virtual.simulator import VirtualRobot
 
-    scenarios = paper_scenarios()
-    scenario = scenarios[scenario_name] if scenario_name else next(iter(scenarios.values()))
+    scenario = find_scenario(scenario_name, None, "--scenario")
     return VirtualRobot(SimulatorParams(), scenario, seed)
 
 

@@ -41,10 +41,9 @@ from typing import ClassVar, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
-from hal.base import Backend, Channel, CodeChannel, CounterChannel, RawReading
-from hal.calibration import CounterCalibration, LinearCalibration
+from hal.base import Backend, ChannelConfig, RawReader, RawReading
 from hal.clock import monotonic_ns
-from hal.config import CodeChannelConfig, CounterChannelConfig, HalConfig
+from hal.config import CounterChannelConfig, HalConfig
 from hal.errors import (
     ConfigError,
     DecodeError,
@@ -178,50 +177,6 @@ class _Card:
         return low | (high << 8)
 
 
-class UppCounterChannel(CounterChannel):
-    """A latched up/down counter, read byte-wise after the tick's latch."""
-
-    def __init__(
-        self,
-        config: CounterChannelConfig,
-        calibration: CounterCalibration,
-        backend: UppBackend,
-        counter: int,
-    ) -> None:
-        super().__init__(config, calibration)
-        self._backend = backend
-        self.counter = counter
-
-    def _read_raw(self, timeout_s: float) -> RawReading | None:
-        backend = self._backend
-        if backend.latch_error is not None:
-            raise backend.latch_error
-        card = backend.card
-        assert card is not None
-        return RawReading(card.read_counter(self.counter), backend.latch_t_ns)
-
-
-class UppCodeChannel(CodeChannel):
-    """One A/D multiplexer input: select, start, poll end-of-conversion, read two bytes."""
-
-    def __init__(
-        self,
-        config: CodeChannelConfig,
-        calibration: LinearCalibration,
-        backend: UppBackend,
-        mux: int,
-    ) -> None:
-        super().__init__(config, calibration)
-        self._backend = backend
-        self.mux = mux
-
-    def _read_raw(self, timeout_s: float) -> RawReading | None:
-        card = self._backend.card
-        assert card is not None
-        t_ns = monotonic_ns()
-        return RawReading(card.convert(self.mux, timeout_s), t_ns)
-
-
 class UppBackend(Backend):
     """UPP-style counter/ADC card over a register window (see the module docstring)."""
 
@@ -250,36 +205,22 @@ class UppBackend(Backend):
                     "(counter number or A/D multiplexer input)"
                 )
             if isinstance(ch, CounterChannelConfig):
-                if not 0 <= ch.address < regmap.counters:
-                    raise ConfigError(
-                        f"{where}.address = {ch.address}: counter must be 0..{regmap.counters - 1}"
-                    )
-                if ch.bits != regmap.counter_bits:
-                    raise ConfigError(
-                        f"{where}.bits = {ch.bits}: the card's counters are "
-                        f"{regmap.counter_bits}-bit (regmap.counter_bits)"
-                    )
-                if ch.address in counters:
-                    raise ConfigError(
-                        f"{where}.address: counter {ch.address} is already {counters[ch.address]!r}"
-                    )
-                counters[ch.address] = ch.name
+                what, count, used = "counter", regmap.counters, counters
+                fits = ch.bits == regmap.counter_bits
+                width = f"counters are {regmap.counter_bits}-bit (regmap.counter_bits)"
             else:
-                if not 0 <= ch.address < regmap.adc_channels:
-                    raise ConfigError(
-                        f"{where}.address = {ch.address}: A/D input must be "
-                        f"0..{regmap.adc_channels - 1}"
-                    )
-                if ch.bits != regmap.adc_bits or ch.signed:
-                    raise ConfigError(
-                        f"{where}.bits = {ch.bits}: the card's A/D codes are unsigned "
-                        f"{regmap.adc_bits}-bit (regmap.adc_bits)"
-                    )
-                if ch.address in muxes:
-                    raise ConfigError(
-                        f"{where}.address: A/D input {ch.address} is already {muxes[ch.address]!r}"
-                    )
-                muxes[ch.address] = ch.name
+                what, count, used = "A/D input", regmap.adc_channels, muxes
+                fits = ch.bits == regmap.adc_bits and not ch.signed
+                width = f"A/D codes are unsigned {regmap.adc_bits}-bit (regmap.adc_bits)"
+            if not 0 <= ch.address < count:
+                raise ConfigError(f"{where}.address = {ch.address}: {what} must be 0..{count - 1}")
+            if not fits:
+                raise ConfigError(f"{where}.bits = {ch.bits}: the card's {width}")
+            if ch.address in used:
+                raise ConfigError(
+                    f"{where}.address: {what} {ch.address} is already {used[ch.address]!r}"
+                )
+            used[ch.address] = ch.name
 
     def _open(self) -> None:
         opts = self.options
@@ -339,14 +280,20 @@ class UppBackend(Backend):
         self.latch_error = None
         self.latch_t_ns = monotonic_ns()
 
-    def _create_channel(
-        self,
-        config: CounterChannelConfig | CodeChannelConfig,
-        calibration: CounterCalibration | LinearCalibration,
-    ) -> Channel:
-        assert isinstance(config.address, int)
-        if isinstance(config, CounterChannelConfig):
-            assert isinstance(calibration, CounterCalibration)
-            return UppCounterChannel(config, calibration, self, config.address)
-        assert isinstance(calibration, LinearCalibration)
-        return UppCodeChannel(config, calibration, self, config.address)
+    def _raw_reader(self, config: ChannelConfig) -> RawReader:
+        address = config.address
+        assert isinstance(address, int)
+
+        def read_latched_counter(timeout_s: float) -> RawReading:
+            if self.latch_error is not None:
+                raise self.latch_error
+            assert self.card is not None
+            return RawReading(self.card.read_counter(address), self.latch_t_ns)
+
+        def convert(timeout_s: float) -> RawReading:
+            """Select the A/D input, start, poll end-of-conversion, read two bytes."""
+            assert self.card is not None
+            t_ns = monotonic_ns()
+            return RawReading(self.card.convert(address, timeout_s), t_ns)
+
+        return read_latched_counter if isinstance(config, CounterChannelConfig) else convert

@@ -411,13 +411,10 @@ def create_register_file(path: str | os.PathLike[str], size: int) -> int:
 
 def _build_robot(args: argparse.Namespace, regmap: UppRegisterMap) -> Any:
     from hal.virtual.params import SimulatorParams
-    from hal.virtual.scenario import load_scenarios, paper_scenarios
+    from hal.virtual.scenario import find_scenario
     from hal.virtual.simulator import VirtualRobot
 
-    scenarios = load_scenarios(args.scenarios_file) if args.scenarios_file else paper_scenarios()
-    name = args.scenario or next(iter(scenarios))
-    if name not in scenarios:
-        raise EmulatorError(f"unknown scenario {name!r}; known: {', '.join(scenarios)}")
+    scenario = find_scenario(args.scenario, args.scenarios_file, "--scenario")
     params = SimulatorParams.ideal() if args.ideal else SimulatorParams()
     if params.encoder.counter_bits != regmap.counter_bits:
         params = params.model_copy(
@@ -429,7 +426,7 @@ def _build_robot(args: argparse.Namespace, regmap: UppRegisterMap) -> Any:
         params = params.model_copy(
             update={"adc": params.adc.model_copy(update={"bits": regmap.adc_bits})}
         )
-    return VirtualRobot(params, scenarios[name], seed=args.seed)
+    return VirtualRobot(params, scenario, seed=args.seed)
 
 
 def build_arg_parser() -> argparse.ArgumentParser:

@@ -36,7 +36,7 @@ from typing import ClassVar, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
-from hal.base import Backend, Channel, CodeChannel, CounterChannel, RawReading
+from hal.base import Backend, ChannelConfig, CounterChannel, RawReader, RawReading
 from hal.calibration import CounterCalibration, LinearCalibration
 from hal.config import (
     CodeChannelConfig,
@@ -47,7 +47,7 @@ from hal.config import (
 from hal.errors import ConfigError
 from hal.types import WHEEL_ROLES, Role, Truth
 from hal.virtual.params import SimulatorParams
-from hal.virtual.scenario import Scenario, load_scenarios, paper_scenarios
+from hal.virtual.scenario import Scenario, find_scenario
 from hal.virtual.simulator import RawReading as SimReading
 from hal.virtual.simulator import VirtualRobot
 
@@ -107,30 +107,6 @@ class VirtualOptions(BaseModel):
         default_factory=dict, description="SimulatorParams overrides, by section"
     )
     faults: list[VirtualFault] = Field(default_factory=list)
-
-
-class VirtualCounterChannel(CounterChannel):
-    def __init__(
-        self, config: CounterChannelConfig, calibration: CounterCalibration, backend: VirtualBackend
-    ) -> None:
-        super().__init__(config, calibration)
-        self._backend = backend
-
-    def _read_raw(self, timeout_s: float) -> RawReading | None:
-        backend = self._backend
-        return RawReading(backend.raw[self.role], backend.t_ns)
-
-
-class VirtualCodeChannel(CodeChannel):
-    def __init__(
-        self, config: CodeChannelConfig, calibration: LinearCalibration, backend: VirtualBackend
-    ) -> None:
-        super().__init__(config, calibration)
-        self._backend = backend
-
-    def _read_raw(self, timeout_s: float) -> RawReading | None:
-        backend = self._backend
-        return RawReading(backend.raw[self.role], backend.t_ns)
 
 
 class VirtualBackend(Backend):
@@ -199,16 +175,7 @@ class VirtualBackend(Backend):
         opts = self.options
         if isinstance(opts.scenario, Scenario):
             return opts.scenario
-        scenarios = (
-            load_scenarios(opts.scenarios_file) if opts.scenarios_file else paper_scenarios()
-        )
-        if opts.scenario is None:
-            return next(iter(scenarios.values()))
-        if opts.scenario not in scenarios:
-            raise ConfigError(
-                f"hal.options.scenario = {opts.scenario!r}: unknown; known: {', '.join(scenarios)}"
-            )
-        return scenarios[opts.scenario]
+        return find_scenario(opts.scenario, opts.scenarios_file, "hal.options.scenario")
 
     # -- lifecycle -----------------------------------------------------------------------
 
@@ -235,16 +202,9 @@ class VirtualBackend(Backend):
             return self.params.nominal_accel_y_calibration()
         return None
 
-    def _create_channel(
-        self,
-        config: CounterChannelConfig | CodeChannelConfig,
-        calibration: CounterCalibration | LinearCalibration,
-    ) -> Channel:
-        if isinstance(config, CounterChannelConfig):
-            assert isinstance(calibration, CounterCalibration)
-            return VirtualCounterChannel(config, calibration, self)
-        assert isinstance(calibration, LinearCalibration)
-        return VirtualCodeChannel(config, calibration, self)
+    def _raw_reader(self, config: ChannelConfig) -> RawReader:
+        role = config.role
+        return lambda timeout_s: RawReading(self.raw[role], self.t_ns)
 
     # -- reading ------------------------------------------------------------------------
 

@@ -363,3 +363,14 @@ def paper_scenarios() -> dict[str, Scenario]:
             raise ConfigError(f"{path}: missing the paper's scenario(s) {missing}")
         return {name: loaded[name] for name in PAPER_SCENARIO_NAMES}
     return builtin_paper_scenarios()  # installed without the source tree
+
+
+def find_scenario(name: str | None, scenarios_file: str | Path | None, where: str) -> Scenario:
+    """Scenario ``name`` (None: the first) of ``scenarios_file`` (None: the paper's runs);
+    an unknown name raises :class:`ConfigError` naming ``where``, the option that gave it."""
+    scenarios = load_scenarios(scenarios_file) if scenarios_file else paper_scenarios()
+    if name is None:
+        return next(iter(scenarios.values()))
+    if name not in scenarios:
+        raise ConfigError(f"{where} = {name!r}: unknown; known: {', '.join(scenarios)}")
+    return scenarios[name]
