@@ -1,29 +1,8 @@
 """The ROS bag backend (registry name ``rosbag``): HAL channels replayed from a recorded ROS
 1 bag, ROS 2 bag (sqlite3) or ROS 2 MCAP bag, as the CAN backend replays a candump log.
 
-Configuration (``[hal]`` of a posd config; see ``configs/husky-rl-test1.toml``)::
-
-    [hal]
-    backend = "rosbag"
-    [hal.options]
-    bag = "../shared/data/husky-rl-test1/test1.bag"   # a .bag file or a ROS 2 bag directory
-    lockstep = false          # true: offline, each read_all(t) advances the bag to t
-    speed = 1.0               # timed replay: the recorded timing times this factor
-    time_source = "header"    # header stamps (default) or "record" (the bag's own times)
-    track_m = 1.07025         # splits a Twist into wheel speeds: v -/+ w * track / 2
-    [hal.options.topics."/imu/data"]
-    mounting = { roll_rad = 1.5707963267948966, pitch_rad = 0.0, yaw_rad = -1.5707963267948966 }
-    stamp_offset_s = 0.0      # added to the topic's stamps (a known transport latency)
-
-    [[hal.channels]]
-    kind = "code"
-    name = "gyro_z"
-    role = "yaw_rate"
-    bits = 32
-    signed = true
-    address = "/imu/data:angular_velocity"     # TOPIC:FIELD (hal.rosbag.reader)
-    stale_timeout_s = 0.1
-    options = { resolution = 1e-6 }            # field units per code
+Options: :class:`RosbagOptions` (a working config: ``configs/husky-rl-test1.toml``); a
+channel's ``address`` is ``TOPIC:FIELD`` and its options :class:`RosbagChannelOptions`.
 
 Channels (see :mod:`hal.rosbag.reader` for the address grammar):
 
@@ -70,8 +49,8 @@ from typing import Any, ClassVar, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
-from hal.base import Backend, CodeChannel, CounterChannel, RawReading
-from hal.calibration import CounterCalibration, LinearCalibration
+from hal.base import Backend, Calibration, ChannelConfig, RawReader, RawReading
+from hal.calibration import LinearCalibration
 from hal.clock import monotonic_ns
 from hal.config import (
     CodeChannelConfig,
@@ -212,52 +191,6 @@ class _Binding:
         self.topic: TopicState | None = None
 
 
-class _RosbagCodeChannel(CodeChannel):
-    def __init__(
-        self,
-        config: CodeChannelConfig,
-        calibration: LinearCalibration,
-        backend: RosbagBackend,
-        binding: _Binding,
-    ) -> None:
-        super().__init__(config, calibration)
-        self._backend = backend
-        assert binding.topic is not None
-        self._topic = binding.topic
-        self._per_code = 1.0 / binding.options.resolution
-
-    def _read_raw(self, timeout_s: float) -> RawReading | None:
-        sample = self._topic.current
-        if sample is None:
-            return None
-        value = self._backend._value(sample, self.name)
-        return RawReading(round(value * self._per_code), self._backend.tick_ns(sample.stamp_ns))
-
-
-class _RosbagCounterChannel(CounterChannel):
-    def __init__(
-        self,
-        config: CounterChannelConfig,
-        calibration: CounterCalibration,
-        backend: RosbagBackend,
-        binding: _Binding,
-        counts_per_unit: float,
-    ) -> None:
-        super().__init__(config, calibration)
-        self._backend = backend
-        assert binding.topic is not None
-        self._topic = binding.topic
-        self._counts_per_unit = counts_per_unit
-
-    def _read_raw(self, timeout_s: float) -> RawReading | None:
-        sample = self._topic.current
-        if sample is None:
-            return None
-        value = self._backend._value(sample, self.name)
-        count = round(value * self._counts_per_unit) % self._modulus
-        return RawReading(count, self._backend.tick_ns(sample.stamp_ns))
-
-
 class RosbagBackend(Backend):
     """HAL backend replaying topics of a ROS bag (see the module docstring)."""
 
@@ -379,29 +312,40 @@ class RosbagBackend(Backend):
         side = -1.0 if role is Role.LEFT_WHEEL else 1.0
         return ChannelField(cfg.name, resolved.getter, "twist", side=side, half_track_m=track / 2)
 
-    def _nominal_calibration(
-        self, config: CounterChannelConfig | CodeChannelConfig
-    ) -> CounterCalibration | LinearCalibration | None:
+    def _nominal_calibration(self, config: ChannelConfig) -> Calibration | None:
+        binding = self._bindings[config.name]
         if isinstance(config, CounterChannelConfig):
-            return None
-        options = self._bindings[config.name].options
+            raise RosbagConfigError(
+                f"{binding.where}: a counter needs [calibration]: wheel_radius_m + "
+                "pulses_per_rev (a wheel angle in rad), or metres_per_count (travel in m)"
+            )
+        options = binding.options
         return LinearCalibration(
             scale=options.resolution * options.unit_scale, offset=0.0, unit=options.unit
         )
 
-    def _create_channel(
-        self,
-        config: CounterChannelConfig | CodeChannelConfig,
-        calibration: CounterCalibration | LinearCalibration,
-    ) -> CodeChannel | CounterChannel:
+    def _raw_reader(self, config: ChannelConfig) -> RawReader:
+        """The held value of the channel's topic as an integer: a code of ``resolution``
+        field units, or a count modulo ``2**bits``."""
         binding = self._bindings[config.name]
+        topic = binding.topic
+        assert topic is not None
+        name = config.name
         if isinstance(config, CounterChannelConfig):
-            assert isinstance(calibration, CounterCalibration)
-            return _RosbagCounterChannel(
-                config, calibration, self, binding, self._counts_per_unit(binding)
-            )
-        assert isinstance(calibration, LinearCalibration)
-        return _RosbagCodeChannel(config, calibration, self, binding)
+            per_unit, modulus = self._counts_per_unit(binding), 1 << config.bits
+        else:
+            per_unit, modulus = 1.0 / binding.options.resolution, None
+
+        def read(timeout_s: float) -> RawReading | None:
+            sample = topic.current
+            if sample is None:
+                return None
+            raw = round(self._value(sample, name) * per_unit)
+            if modulus is not None:
+                raw %= modulus
+            return RawReading(raw, self.tick_ns(sample.stamp_ns))
+
+        return read
 
     @staticmethod
     def _counts_per_unit(binding: _Binding) -> float:
@@ -410,11 +354,7 @@ class RosbagBackend(Backend):
         cfg = binding.config
         assert isinstance(cfg, CounterChannelConfig)
         cal = cfg.calibration
-        if cal is None:
-            raise RosbagConfigError(
-                f"{binding.where}: a counter needs [calibration]: wheel_radius_m + "
-                "pulses_per_rev (a wheel angle in rad), or metres_per_count (travel in m)"
-            )
+        assert cal is not None  # else _nominal_calibration refused the channel
         if cal.metres_per_count is not None:
             return 1.0 / cal.metres_per_count
         assert cal.pulses_per_rev is not None

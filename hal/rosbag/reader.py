@@ -65,21 +65,8 @@ VECTOR_AXIS: Mapping[Role, int] = {Role.ACCEL_X: 0, Role.ACCEL_Y: 1, Role.YAW_RA
 """the body-frame component a Vector3 field gives each role (x forward, y left, z up)"""
 
 _NUMERIC = frozenset(
-    {
-        "bool",
-        "byte",
-        "char",
-        "int8",
-        "int16",
-        "int32",
-        "int64",
-        "uint8",
-        "uint16",
-        "uint32",
-        "uint64",
-        "float32",
-        "float64",
-    }
+    {"bool", "byte", "char", "float32", "float64"}
+    | {f"{sign}int{bits}" for sign in ("", "u") for bits in (8, 16, 32, 64)}
 )
 _SEGMENT = re.compile(r"^([A-Za-z_][A-Za-z0-9_]*)(?:\[([^\[\]]+)\])?$")
 
@@ -252,71 +239,58 @@ def resolve_field(fielddefs: Mapping[str, Any], msgtype: str, address: Address) 
             f"{address.text}: {address.field_path} of {msgtype} is a {_type_label(desc)}; a "
             "channel needs a number, a geometry_msgs/Vector3 or a geometry_msgs/Twist"
         )
-    return ResolvedField(kind, type_name, _FieldGetter(steps))
+    return ResolvedField(kind, type_name, _field_getter(steps))
 
 
-@dataclass(frozen=True, slots=True)
-class _Step:
-    """One step of a field path: read attribute ``name`` ('attr'), take element
-    ``index`` ('index'), or take the element whose entry in the ``name`` array of the
-    message the array was read from is ``joint`` ('joint'). ``label``: the path so far."""
-
-    kind: str
-    name: str = ""
-    index: int = 0
-    joint: str = ""
-    label: str = ""
+_Step = Callable[[Any, Any], tuple[Any, Any]]
+"""one step of a field path: (object, the message it was read from) -> the same pair one
+step further; ``label`` in the factories below is the path so far, for errors"""
 
 
 def _attr_step(name: str) -> _Step:
-    return _Step("attr", name=name)
+    return lambda obj, parent: (obj, getattr(obj, name))
 
 
 def _index_step(index: int, label: str) -> _Step:
-    return _Step("index", index=index, label=label)
+    def step(obj: Any, parent: Any) -> tuple[Any, Any]:
+        try:
+            return parent, obj[index]
+        except IndexError:
+            raise FieldValueError(f"{label} has {len(obj)} elements, no [{index}]") from None
+
+    return step
 
 
 def _named_step(joint: str, label: str) -> _Step:
-    return _Step("joint", joint=joint, label=label)
+    """The element whose entry in the ``name`` array beside the array is ``joint``."""
+
+    def step(obj: Any, parent: Any) -> tuple[Any, Any]:
+        names: list[str] = [] if parent is None else list(parent.name)
+        try:
+            position = names.index(joint)
+        except ValueError:
+            raise FieldValueError(f"joint {joint!r} not in this message's names {names}") from None
+        if position >= len(obj):
+            raise FieldValueError(
+                f"{label} has {len(obj)} elements, none for joint {joint!r} (name index {position})"
+            )
+        return parent, obj[position]
+
+    return step
 
 
-class _FieldGetter:
+def _field_getter(steps: Sequence[_Step]) -> Callable[[Any], Any]:
     """A compiled field path: ``getter(msg)`` returns the value at the path (raises
     :class:`FieldValueError` when this message has none there)."""
+    steps = tuple(steps)
 
-    __slots__ = ("_steps",)
-
-    def __init__(self, steps: Sequence[_Step]) -> None:
-        self._steps = tuple(steps)
-
-    def __call__(self, msg: Any) -> Any:
-        parent: Any = None
-        obj = msg
-        for step in self._steps:
-            if step.kind == "attr":
-                parent, obj = obj, getattr(obj, step.name)
-            elif step.kind == "index":
-                try:
-                    obj = obj[step.index]
-                except IndexError:
-                    raise FieldValueError(
-                        f"{step.label} has {len(obj)} elements, no [{step.index}]"
-                    ) from None
-            else:
-                names: list[str] = [] if parent is None else list(parent.name)
-                try:
-                    position = names.index(step.joint)
-                except ValueError:
-                    raise FieldValueError(
-                        f"joint {step.joint!r} not in this message's names {names}"
-                    ) from None
-                if position >= len(obj):
-                    raise FieldValueError(
-                        f"{step.label} has {len(obj)} elements, none for joint "
-                        f"{step.joint!r} (name index {position})"
-                    )
-                obj = obj[position]
+    def get(msg: Any) -> Any:
+        parent, obj = None, msg
+        for step in steps:
+            parent, obj = step(obj, parent)
         return obj
+
+    return get
 
 
 # -- the mounting rotation ---------------------------------------------------------------
