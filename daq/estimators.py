@@ -14,12 +14,10 @@ and after a numerical failure the filter is restarted from its last good pose.
 
 from __future__ import annotations
 
-import inspect
 import math
 from dataclasses import dataclass
 from typing import Any
 
-import numpy as np
 from pydantic import ValidationError
 
 from fusion.errors import FusionError, NumericalError
@@ -95,17 +93,9 @@ class Estimators:
         if baselines:
             from fusion.baselines import make_baselines
 
-            if "start" in inspect.signature(make_baselines).parameters:
-                self.baselines = dict(make_baselines(geometry, start=start))
-            else:
-                self.baselines = dict(make_baselines(geometry))
+            self.baselines = dict(make_baselines(geometry, start=start))
         self.last_pose = start
         self.restarts = 0
-        self._covariance_takes: Any = None
-        """(flat indices of the pose block and the diagonal, P's shape, pose block
-        length) once the fast path of
-        :meth:`covariance_lists` was checked against the output's properties; False
-        when it does not match them (the properties are used)"""
 
     def step(self, frame: SensorFrame) -> StepResult:
         poses: dict[str, Pose2D] = {}
@@ -129,42 +119,3 @@ class Estimators:
         if math.isfinite(pose.x_m) and math.isfinite(pose.y_m) and math.isfinite(pose.theta_rad):
             self.last_pose = pose
         return StepResult(output, poses)
-
-    def covariance_lists(self, output: Any) -> tuple[list[float], list[float]]:
-        """``(pose_covariance, covariance_diagonal)`` of a FusionOutput as lists of Python
-        floats: the values of its properties, read from its covariance matrix in two
-        numpy calls (the properties index it element by element, ~5 us a tick). The fast
-        path is checked bit for bit against the properties on the first output, and not
-        used if they differ."""
-        takes = self._covariance_takes
-        P = getattr(output, "covariance", None)
-        if takes is None:
-            takes = self._covariance_takes = _covariance_takes(output)
-        if takes and type(P) is np.ndarray and P.shape == takes[1]:
-            both = P.take(takes[0]).tolist()  # the pose block, then the diagonal
-            cut = takes[2]
-            return both[:cut], both[cut:]
-        return list(output.pose_covariance), list(output.covariance_diagonal)
-
-
-def _covariance_takes(output: Any) -> tuple[Any, tuple[int, int], int] | bool:
-    """The fast path of :meth:`Estimators.covariance_lists` for this kind of output, or
-    False when it would not give exactly the properties' values."""
-    try:
-        from fusion.error_model import POSE_INDICES
-    except ImportError:
-        return False
-    P = getattr(output, "covariance", None)
-    if type(P) is not np.ndarray or P.ndim != 2 or P.shape[0] != P.shape[1]:
-        return False
-    n = P.shape[0]
-    pose = [i * n + j for i in POSE_INDICES for j in POSE_INDICES]
-    flat = np.array(pose + [i * n + i for i in range(n)], dtype=np.intp)
-    both = P.take(flat).tolist()
-    fast = (both[: len(pose)], both[len(pose) :])
-    slow = (list(output.pose_covariance), list(output.covariance_diagonal))
-    same = all(
-        len(a) == len(b) and list(map(float.hex, a)) == list(map(float.hex, map(float, b)))
-        for a, b in zip(fast, slow, strict=True)
-    )
-    return (flat, (n, n), len(pose)) if same else False

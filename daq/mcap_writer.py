@@ -36,7 +36,6 @@ import contextlib
 import logging
 import os
 import queue
-import struct
 import threading
 import time
 from collections.abc import Callable, Iterable, Mapping
@@ -163,89 +162,13 @@ class _OpenFile:
     schema_ids: dict[str, int] = field(default_factory=dict)
     flushed: bool = False
     """a flush succeeded: the file holds records that read back"""
-    add_message: Callable[[int, int, bytes, int], None] | None = None
-    """the writer's add_message, or the same in fewer calls (:class:`_ChunkAppender`)"""
     identity: tuple[int, int] = (0, 0)
     """(st_dev, st_ino) of the open file, from ``os.fstat`` at open"""
 
 
-_MESSAGE_HEADER = struct.Struct("<BQHIQQ")
-"""an MCAP Message record's opcode, length, channel id, sequence, log and publish time"""
-
-
-class _ChunkAppender:
-    """``mcap.writer.Writer.add_message`` for a chunked writer, in one call instead of
-    ~15: the same statistics, chunk message index and record bytes (one struct pack
-    for the record header instead of six packs and a seek), written into the writer's
-    chunk builder, and the chunk closed at the same size. It reaches into the mcap
-    writer's private state, so :func:`chunk_appender` only uses it after checking that
-    state has the expected shape (mcap 1.x); tests check the files are byte-identical.
-    """
-
-    __slots__ = ("_chunk", "_chunk_size", "_finalize", "_index", "_stats")
-
-    def __init__(self, writer: Writer, chunk_size: int) -> None:
-        from mcap.records import MessageIndex
-
-        self._stats = writer._Writer__statistics  # type: ignore[attr-defined]
-        self._chunk = writer._Writer__chunk_builder  # type: ignore[attr-defined]
-        self._finalize = writer._Writer__finalize_chunk  # type: ignore[attr-defined]
-        self._chunk_size = chunk_size
-        self._index = MessageIndex
-
-    def __call__(self, channel_id: int, log_time: int, data: bytes, publish_time: int) -> None:
-        stats = self._stats
-        if stats.message_count == 0 or log_time < stats.message_start_time:
-            stats.message_start_time = log_time
-        if log_time > stats.message_end_time:
-            stats.message_end_time = log_time
-        stats.channel_message_counts[channel_id] += 1
-        stats.message_count += 1
-        chunk = self._chunk
-        if chunk.num_messages == 0 or log_time < chunk.message_start_time:
-            chunk.message_start_time = log_time
-        if log_time > chunk.message_end_time:
-            chunk.message_end_time = log_time
-        index = chunk.message_indices.get(channel_id)
-        if index is None:
-            index = chunk.message_indices[channel_id] = self._index(
-                channel_id=channel_id, records=[]
-            )
-        buffer = chunk.record_writer._buffer
-        offset = buffer.tell()
-        index.records.append((log_time, offset))
-        chunk.num_messages += 1
-        buffer.write(_MESSAGE_HEADER.pack(5, 22 + len(data), channel_id, 0, log_time, publish_time))
-        buffer.write(data)
-        if offset + 31 + len(data) > self._chunk_size:
-            self._finalize()
-
-
 def chunk_appender(writer: Writer, chunk_size: int) -> Callable[[int, int, bytes, int], None]:
-    """The fastest ``add_message(channel_id, log_time, data, publish_time)`` of a freshly
-    started writer: a :class:`_ChunkAppender` when the mcap writer's private state looks
-    as expected, else the writer's own method."""
-    try:
-        from mcap.opcode import Opcode
-
-        chunk = writer._Writer__chunk_builder  # type: ignore[attr-defined]
-        stats = writer._Writer__statistics  # type: ignore[attr-defined]
-        usable = (
-            int(Opcode.MESSAGE) == 5
-            and writer._Writer__chunk_size == chunk_size  # type: ignore[attr-defined]
-            and chunk is not None
-            and chunk.num_messages == 0
-            and isinstance(chunk.message_indices, dict)
-            and hasattr(chunk.record_writer._buffer, "tell")
-            and isinstance(stats.message_count, int)
-            and hasattr(stats.channel_message_counts, "__getitem__")
-            and callable(writer._Writer__finalize_chunk)  # type: ignore[attr-defined]
-        )
-    except (AttributeError, ImportError):
-        usable = False
-    if not usable:  # pragma: no cover - another mcap version
-        return writer.add_message
-    return _ChunkAppender(writer, chunk_size)
+    """``writer.add_message`` (kept for callers of the former fast path)."""
+    return writer.add_message
 
 
 class McapLogWriter:
@@ -375,7 +298,6 @@ class McapLogWriter:
             writer.start(profile=self.profile, library=self.library)
             opened = _OpenFile(path, stream, writer, time.monotonic())
             opened.identity = (st.st_dev, st.st_ino)
-            opened.add_message = chunk_appender(writer, self.chunk_size)
             for channel in self._channels.values():
                 self._register(opened, channel)
             for name, data in self.metadata.items():
@@ -500,8 +422,7 @@ class McapLogWriter:
         try:
             if channel.channel_id == 0:  # pragma: no cover - registered at open
                 self._register(opened, channel)
-            add = opened.add_message or opened.writer.add_message
-            add(channel.channel_id, log_time_ns, data, publish_ns)
+            opened.writer.add_message(channel.channel_id, log_time_ns, data, publish_ns)
         except OSError as exc:
             self._io_failed(exc)
             self.stats.messages_lost += 1

@@ -17,7 +17,6 @@ import math
 import time
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
-from dataclasses import fields as dataclass_fields
 from time import perf_counter_ns
 from typing import Any
 
@@ -123,32 +122,31 @@ class TickTiming:
     dropped_total: int = 0
 
 
+_TOPIC_SCHEMAS = (  # (topic or prefix + "*", schema name); first match wins
+    ("/raw/counter/*", m.RawCounterMessage.schema_name),
+    ("/raw/adc/*", m.RawCodeMessage.schema_name),
+    ("/raw/code/*", m.RawCodeMessage.schema_name),
+    ("/raw/can", m.CanFrameMessage.schema_name),
+    ("/sensor/*", m.SensorMessage.schema_name),
+    ("/estimate/pose", m.POSE_IN_FRAME),
+    ("/estimate/start", m.POSE_IN_FRAME),
+    ("/truth/pose", m.POSE_IN_FRAME),
+    ("/tf", m.FRAME_TRANSFORM),
+    ("/estimate/state", m.StateMessage.schema_name),
+    ("/fusion/status/*", m.FusionStatusMessage.schema_name),
+    ("/diagnostics", m.LOG),
+    ("/daq/timing", m.TimingMessage.schema_name),
+)
+
+
 def encoder_for_topic(topic: str) -> Encoder | None:
     """The encoder of any topic posd writes, by name (the writer registers channels that
     appear at run time, e.g. a new ``/fusion/status/<source>``, through this)."""
-    enc = m.encoder_for
-    if topic.startswith("/raw/counter/"):
-        return enc(m.RawCounterMessage.schema_name)
-    if topic.startswith(("/raw/adc/", "/raw/code/")):
-        return enc(m.RawCodeMessage.schema_name)
-    if topic == "/raw/can":
-        return enc(m.CanFrameMessage.schema_name)
-    if topic.startswith("/sensor/"):
-        return enc(m.SensorMessage.schema_name)
-    if topic in ("/estimate/pose", "/estimate/start", "/truth/pose") or (
-        topic.startswith("/baseline/") and topic.endswith("/pose")
-    ):
-        return enc(m.POSE_IN_FRAME)
-    if topic == "/tf":
-        return enc(m.FRAME_TRANSFORM)
-    if topic == "/estimate/state":
-        return enc(m.StateMessage.schema_name)
-    if topic.startswith("/fusion/status/"):
-        return enc(m.FusionStatusMessage.schema_name)
-    if topic == "/diagnostics":
-        return enc(m.LOG)
-    if topic == "/daq/timing":
-        return enc(m.TimingMessage.schema_name)
+    if topic.startswith("/baseline/") and topic.endswith("/pose"):
+        return m.encoder_for(m.POSE_IN_FRAME)
+    for pattern, schema in _TOPIC_SCHEMAS:
+        if topic == pattern or (pattern[-1] == "*" and topic.startswith(pattern[:-1])):
+            return m.encoder_for(schema)
     return None
 
 
@@ -261,33 +259,26 @@ class Pipeline:
     def topics(self) -> dict[str, Encoder]:
         """Every topic this pipeline can write, with its encoder (registered up front, so
         each file lists every channel even before its first message)."""
-        enc = m.encoder_for
-        topics: dict[str, Encoder] = {}
-        if not self._all_records:
-            topics["/estimate/state"] = enc(m.StateMessage.schema_name)
-            topics["/diagnostics"] = enc(m.LOG)
-            return topics
-        for role, topic in self._raw_topics.items():
-            kind = self.channels[role].kind
-            topics[topic] = enc(
-                m.RawCounterMessage.schema_name
-                if kind is ChannelKind.COUNTER
-                else m.RawCodeMessage.schema_name
-            )
-        if self.has_can:
-            topics["/raw/can"] = enc(m.CanFrameMessage.schema_name)
-        for topic in self._sensor_topics.values():
-            topics[topic] = enc(m.SensorMessage.schema_name)
-        topics["/estimate/pose"] = enc(m.POSE_IN_FRAME)
-        topics["/estimate/start"] = enc(m.POSE_IN_FRAME)
-        topics["/tf"] = enc(m.FRAME_TRANSFORM)
-        topics["/estimate/state"] = enc(m.StateMessage.schema_name)
-        for topic in self._baseline_topics.values():
-            topics[topic] = enc(m.POSE_IN_FRAME)
-        topics["/diagnostics"] = enc(m.LOG)
-        topics["/daq/timing"] = enc(m.TimingMessage.schema_name)
-        if self.has_truth:
-            topics["/truth/pose"] = enc(m.POSE_IN_FRAME)
+        names = ["/estimate/state", "/diagnostics"]
+        if self._all_records:
+            names = [
+                *self._raw_topics.values(),
+                *(["/raw/can"] if self.has_can else []),
+                *self._sensor_topics.values(),
+                "/estimate/pose",
+                "/estimate/start",
+                "/tf",
+                "/estimate/state",
+                *self._baseline_topics.values(),
+                "/diagnostics",
+                "/daq/timing",
+                *(["/truth/pose"] if self.has_truth else []),
+            ]
+        topics = {}
+        for name in names:
+            enc = encoder_for_topic(name)
+            assert enc is not None, name
+            topics[name] = enc
         return topics
 
     def status_topic(self, source: str) -> str:
@@ -440,7 +431,7 @@ class Pipeline:
             slot = slots.get(role) or self._slot(role)
             v = sample.value
             if type(v) is not float:
-                v = _as_float(v)
+                v = math.nan if v is None else float(v)
             finite = v - v == 0.0
             sample_t = sample.t_ns
             if not sample.valid:
@@ -457,8 +448,9 @@ class Pipeline:
                 detail = ""
             counter = sample.kind is _COUNTER
             if full and slot.raw_topic is not None:
+                raw_msg: m.RawCounterMessage | m.RawCodeMessage
                 if counter:
-                    raw_msg: dict[str, Any] = {
+                    raw_msg = {
                         "t_ns": sample_t,
                         "tick": index,
                         "channel": sample.channel,
@@ -520,22 +512,17 @@ class Pipeline:
             values[role] = filtered
             valid[role] = ok
             if full:
-                append(
-                    (
-                        slot.sensor_topic,
-                        wall_t,
-                        {
-                            "t_ns": t_ns,
-                            "tick": index,
-                            "role": slot.name,
-                            "unit": unit,
-                            "value": value if value - value == 0.0 else None,
-                            "filtered": filtered if filtered_finite else None,
-                            "valid": ok,
-                            "reason": reason._value_ if reason is not _OK or ok else "not_finite",
-                        },
-                    )
-                )
+                sensor_msg: m.SensorMessage = {
+                    "t_ns": t_ns,
+                    "tick": index,
+                    "role": slot.name,
+                    "unit": unit,
+                    "value": value if value - value == 0.0 else None,
+                    "filtered": filtered if filtered_finite else None,
+                    "valid": ok,
+                    "reason": reason._value_ if reason is not _OK or ok else "not_finite",
+                }
+                append((slot.sensor_topic, wall_t, sensor_msg))
         return self._frame(t_ns, dt_s, values, valid)
 
     def _estimate_stage(
@@ -611,20 +598,7 @@ class Pipeline:
         ay = values.get(_ACCEL_Y, _NAN)
         if not (accel_valid and ay - ay == 0.0):
             ay = last.get(_ACCEL_Y, 0.0)
-        if _FRAME_POSITIONAL:  # half the cost of keywords (a frozen dataclass)
-            return SensorFrame(
-                t_ns,
-                dt_s,
-                d_left if wheels_valid else 0.0,
-                d_right if wheels_valid else 0.0,
-                yaw,
-                ax,
-                ay,
-                wheels_valid,
-                gyro_valid,
-                accel_valid,
-            )
-        return SensorFrame(  # pragma: no cover - SensorFrame's fields were reordered
+        return SensorFrame(
             t_ns=t_ns,
             dt_s=dt_s,
             d_left_m=d_left if wheels_valid else 0.0,
@@ -650,14 +624,12 @@ class Pipeline:
         full = self._all_records
         stats = self.stats
         if full:
-            sec, nsec = divmod(wall_t, 1_000_000_000)
-            topics = self._baseline_topics
             for name, bpose in result.baselines.items():
                 append(
                     (
-                        topics[name],
+                        self._baseline_topics[name],
                         wall_t,
-                        _pose(sec, nsec, NAV_FRAME, bpose.x_m, bpose.y_m, bpose.theta_rad),
+                        m.pose_in_frame(wall_t, NAV_FRAME, bpose.x_m, bpose.y_m, bpose.theta_rad),
                     )
                 )
         out = result.output
@@ -673,70 +645,39 @@ class Pipeline:
         if self._first_fused_tick is None:
             self._first_fused_tick = index
         pose = out.pose
-        x, y, theta = pose.x_m, pose.y_m, pose.theta_rad
         stats.last_pose = pose
         speed = out.speed_mps
         # the estimate's motion over the tick (its compensated wheel travel), not the
         # step of the pose, which holds the filter's position corrections too
         step = abs(speed) * dt_s
-        if step - step == 0.0:
+        if math.isfinite(step):
             stats.distance_m += step
         stats.last_speed_mps = speed
-        estimates = out.error_estimates
-        errors = dict(zip(out.error_names, estimates, strict=False))
-        if set(map(type, estimates)) <= _FLOAT_ONLY and _isfinite(sum(estimates)):
-            # exact, finite floats (a sum that overflowed takes the careful path)
-            stats.sensor_errors = errors.copy()
-        else:
-            checked = {n: m.finite_or_none(v) for n, v in errors.items()}
-            stats.sensor_errors = {k: v for k, v in checked.items() if v is not None}
-            errors = {k: (v if v is not None else 0.0) for k, v in checked.items()}
-        # the pose as finite Python floats, shared by /estimate/pose, /tf and
-        # /estimate/state
-        x, y, theta = m.finite_planar(x, y, theta)
+        errors = dict(zip(out.error_names, m.finite_list(out.error_estimates), strict=False))
+        stats.sensor_errors = {k: v for k, v in errors.items() if v is not None}
+        x, y, theta = m.finite(pose.x_m), m.finite(pose.y_m), m.finite(pose.theta_rad)
         if full:
-            append(("/estimate/pose", wall_t, _pose(sec, nsec, NAV_FRAME, x, y, theta)))
+            append(("/estimate/pose", wall_t, m.pose_in_frame(wall_t, NAV_FRAME, x, y, theta)))
             append(
-                (
-                    "/tf",
-                    wall_t,
-                    m.stamped_frame_transform(sec, nsec, NAV_FRAME, BODY_FRAME, x, y, theta),
-                )
+                ("/tf", wall_t, m.frame_transform(wall_t, NAV_FRAME, BODY_FRAME, x, y, theta))
             )
-        # lists of Python floats: finite unless the sum is not (or overflowed)
-        pose_covariance, diagonal = self.estimators.covariance_lists(out)
-        if not _isfinite(sum(pose_covariance)):
-            pose_covariance = [_finite(v) for v in pose_covariance]
-        covariance = dict(zip(out.state_names, diagonal, strict=False))
-        if not _isfinite(sum(diagonal)):
-            covariance = {n: _finite(v) for n, v in covariance.items()}
-        yaw_rate = out.yaw_rate_rps
-        append(
-            (
-                "/estimate/state",
-                wall_t,
-                {
-                    "t_ns": t_ns,
-                    "tick": index,
-                    "x_m": x,
-                    "y_m": y,
-                    "theta_rad": theta,
-                    "speed_mps": (
-                        speed if type(speed) is float and speed - speed == 0.0 else _finite(speed)
-                    ),
-                    "yaw_rate_rps": (
-                        yaw_rate
-                        if type(yaw_rate) is float and yaw_rate - yaw_rate == 0.0
-                        else _finite(yaw_rate)
-                    ),
-                    "sensor_errors": errors,
-                    "covariance_diagonal": covariance,
-                    "distance_m": stats.distance_m,
-                    "pose_covariance": pose_covariance,
-                    "at_rest": bool(out.at_rest),
-                },
-            )
-        )
+        state: m.StateMessage = {
+            "t_ns": t_ns,
+            "tick": index,
+            "x_m": x,
+            "y_m": y,
+            "theta_rad": theta,
+            "speed_mps": m.finite(speed),
+            "yaw_rate_rps": m.finite(out.yaw_rate_rps),
+            "sensor_errors": {k: 0.0 if v is None else v for k, v in errors.items()},
+            "covariance_diagonal": dict(
+                zip(out.state_names, m.finite_floats(out.covariance_diagonal), strict=False)
+            ),
+            "distance_m": stats.distance_m,
+            "pose_covariance": m.finite_floats(out.pose_covariance),
+            "at_rest": bool(out.at_rest),
+        }
+        append(("/estimate/state", wall_t, state))
         for status in out.statuses:
             source = status.source
             topic = self._status_topics.get(source)
@@ -744,24 +685,19 @@ class Pipeline:
                 self.status_sources.add(source)
                 topic = self._status_topics[source] = self.status_topic(source)
             if full:
-                append(
-                    (
-                        topic,
-                        status.t_ns + self.wall_offset_ns,
-                        {
-                            "t_ns": status.t_ns,
-                            "tick": index,
-                            "source": source,
-                            "observation": _finite_list(status.observation),
-                            "innovation": _finite_list(status.innovation),
-                            "innovation_variance": _finite_list(status.innovation_variance),
-                            "nis": m.finite_or_none(status.nis),
-                            "test_ratio": m.finite_or_none(status.test_ratio),
-                            "rejected": bool(status.rejected),
-                            "fused": bool(status.fused),
-                        },
-                    )
-                )
+                message: m.FusionStatusMessage = {
+                    "t_ns": status.t_ns,
+                    "tick": index,
+                    "source": source,
+                    "observation": m.finite_list(status.observation),
+                    "innovation": m.finite_list(status.innovation),
+                    "innovation_variance": m.finite_list(status.innovation_variance),
+                    "nis": m.finite_or_none(status.nis),
+                    "test_ratio": m.finite_or_none(status.test_ratio),
+                    "rejected": bool(status.rejected),
+                    "fused": bool(status.fused),
+                }
+                append((topic, status.t_ns + self.wall_offset_ns, message))
         if out.events:
             self._event_records(out.events, t_ns, append)
 
@@ -832,39 +768,9 @@ _STALE = Reason.STALE
 _COUNTER = ChannelKind.COUNTER
 _LEFT, _RIGHT, _YAW = Role.LEFT_WHEEL, Role.RIGHT_WHEEL, Role.YAW_RATE
 _ACCEL_X, _ACCEL_Y = Role.ACCEL_X, Role.ACCEL_Y
-_FLOAT_ONLY = {float}
-_FRAME_POSITIONAL = tuple(f.name for f in dataclass_fields(SensorFrame)) == (
-    "t_ns",
-    "dt_s",
-    "d_left_m",
-    "d_right_m",
-    "yaw_rate_rps",
-    "accel_x_mps2",
-    "accel_y_mps2",
-    "wheels_valid",
-    "gyro_valid",
-    "accel_valid",
-)
 
 
-def _as_float(value: Any) -> float:
-    """A sample's value as a Python float (NaN for None)."""
-    return math.nan if value is None else float(value)
-
-
-def _finite_list(values: Iterable[Any]) -> list[float | None]:
-    """:func:`daq.messages.finite_list`, one C call when every value is finite."""
-    floats = list(map(float, values))
-    if _isfinite(sum(floats)):
-        return floats  # type: ignore[return-value]
-    return [v if v - v == 0.0 else None for v in floats]
-
-
-_isfinite = math.isfinite
-_pose = m.stamped_pose_in_frame
-
-
-def timing_message(tick: Tick, timing: TickTiming, process_ns: int) -> dict[str, Any]:
+def timing_message(tick: Tick, timing: TickTiming, process_ns: int) -> m.TimingMessage:
     """The ``/daq/timing`` message of a tick (``process_ns``: the pipeline's own time on
     it, 0 when no pipeline ran)."""
     return {
@@ -882,10 +788,6 @@ def timing_message(tick: Tick, timing: TickTiming, process_ns: int) -> dict[str,
         "queue_depth": timing.queue_depth,
         "dropped_total": timing.dropped_total,
     }
-
-
-def _finite(value: float) -> float:
-    return float(value) if math.isfinite(value) else 0.0
 
 
 # -- offline mode -------------------------------------------------------------------

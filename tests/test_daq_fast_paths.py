@@ -1,24 +1,20 @@
-"""The per-tick fast paths of daq: the prefilter on Python floats, the pipeline's
-``records="state"`` mode, the estimators' covariance lists and the MCAP chunk appender
-give exactly what the straightforward code gives."""
+"""The per-tick fast paths of daq: the prefilter on Python floats and the pipeline's
+``records="state"`` mode give exactly what the straightforward code gives."""
 
 from __future__ import annotations
 
 import math
 from dataclasses import replace
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pytest
 from scipy import signal
 
-import daq.mcap_writer as mw
 from daq import messages as m
-from daq.pipeline import RECORDS_STATE, TickTiming, encoder_for_topic
+from daq.pipeline import RECORDS_STATE, TickTiming
 from daq.prefilters import ButterworthPrefilter
 from hal.types import Reason, Role
-from tests.mcap_helpers import read_tolerant, validate_all
 
 
 class _NumpyPrefilter:
@@ -110,8 +106,8 @@ def test_state_records_mode_gives_the_same_estimates_stats_and_diagnostics() -> 
     for tick, snapshot in ticks:
         a = full.process(tick, snapshot, TickTiming(late_total=1))
         b = lean.process(tick, snapshot, TickTiming(late_total=1))
-        assert [(t, lt, m.generic_encode(msg)) for t, lt, msg in a if t in kept] == [
-            (t, lt, m.generic_encode(msg)) for t, lt, msg in b
+        assert [(t, lt, m.encode(msg)) for t, lt, msg in a if t in kept] == [
+            (t, lt, m.encode(msg)) for t, lt, msg in b
         ]
     assert full.stats == lean.stats
     assert full.estimators.baselines and not lean.estimators.baselines  # not stepped
@@ -126,75 +122,3 @@ def test_records_mode_is_checked() -> None:
     cfg, params, ticks = _inputs(0.05)
     with pytest.raises(ValueError, match="records must be"):
         _pipeline(cfg, params, ticks[0][1], records="some")
-
-
-def test_covariance_lists_equal_the_fusion_outputs_properties() -> None:
-    from bench.pipeline_cost import _inputs, _pipeline
-
-    cfg, params, ticks = _inputs(3.0)
-    checked = 0
-    fresh = _pipeline(cfg, params, ticks[0][1])
-    outputs: list[Any] = []
-    step = fresh.estimators.step
-
-    def recording(frame: Any) -> Any:
-        result = step(frame)
-        outputs.append(result.output)
-        return result
-
-    fresh.estimators.step = recording  # type: ignore[method-assign]
-    for tick, snapshot in ticks:
-        fresh.process(tick, snapshot)
-    for out in outputs:
-        pose_cov, diagonal = fresh.estimators.covariance_lists(out)
-        assert [v.hex() for v in pose_cov] == [float(v).hex() for v in out.pose_covariance]
-        assert [v.hex() for v in diagonal] == [float(v).hex() for v in out.covariance_diagonal]
-        checked += 1
-    assert fresh.estimators._covariance_takes  # the fast path was taken
-    assert checked == len(ticks)
-
-
-def _write(tmp: Path, batches: list[list[Any]], *, fast: bool, chunk_size: int) -> list[bytes]:
-    clock = iter(range(10**18, 10**19, 1000))
-    original = mw.chunk_appender
-    if not fast:
-        mw.chunk_appender = lambda writer, size: writer.add_message  # type: ignore[assignment]
-    try:
-        w = mw.McapLogWriter(
-            tmp,
-            encoder_for_topic=encoder_for_topic,
-            publish_clock=lambda: next(clock),
-            chunk_size=chunk_size,
-        )
-        for k, batch in enumerate(batches):
-            w.write_many(batch)
-            if k % 37 == 0:
-                w.flush()
-        w.close()
-    finally:
-        mw.chunk_appender = original
-    return [p.read_bytes() for p in w.files]
-
-
-@pytest.mark.parametrize("chunk_size", [1 << 20, 2000, 50])
-def test_chunk_appender_writes_the_bytes_mcap_writes(tmp_path: Path, chunk_size: int) -> None:
-    from bench.pipeline_cost import _inputs, _pipeline
-
-    cfg, params, ticks = _inputs(1.5)
-    pipeline = _pipeline(cfg, params, ticks[0][1])
-    batches = [pipeline.process(t, s) for t, s in ticks]
-    fast = _write(tmp_path / "fast", batches, fast=True, chunk_size=chunk_size)
-    plain = _write(tmp_path / "plain", batches, fast=False, chunk_size=chunk_size)
-    assert len(fast) == 1 and fast == plain
-    back = read_tolerant(next((tmp_path / "fast").glob("*.mcap")))
-    assert back.complete
-    assert len(back.messages) == sum(len(b) for b in batches)
-    assert validate_all(back) == len(back.messages)
-    # this mcap version gets the fast path (not the fallback to Writer.add_message)
-    from mcap.writer import Writer
-
-    with (tmp_path / "probe.mcap").open("wb") as fh:
-        writer = Writer(fh, chunk_size=1 << 20)
-        writer.start()
-        assert isinstance(mw.chunk_appender(writer, 1 << 20), mw._ChunkAppender)
-        writer.finish()  # type: ignore[no-untyped-call]
