@@ -990,8 +990,8 @@ def step(
         # the vehicle does not move, so what the encoders show is their dither and the
         # gyro's rate its noise and residual bias. The dead reckoning holds still, and
         # the distance with it (issue 16: integrating the dither crept the position by
-        # centimetres and the distance by 0.45 mm/s over a 9-minute stop). The
-        # covariance still grows as in motion: the update at rest is what shrinks it.
+        # centimetres and the distance by 0.45 mm/s over a 9-minute stop); the
+        # covariance is propagated with the same zero motion (below).
         # Only the tick just before a start is real motion (the detector sees the start
         # one tick late): each tick's travel and turn are held back one tick and dropped
         # when the next tick still stands.
