@@ -31,10 +31,6 @@ class LinearCalibration(BaseModel):
     def to_physical(self, raw: int | float) -> float:
         return float(raw) * self.scale + self.offset
 
-    def to_raw(self, physical: float) -> float:
-        """Inverse map (not rounded)."""
-        return (physical - self.offset) / self.scale
-
     @classmethod
     def adc(
         cls,

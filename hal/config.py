@@ -1,40 +1,9 @@
 """HAL configuration (pydantic v2): backend, backend options, channels, calibration.
 
-A new robot needs a config file, not code. In TOML (the daemon's file has it under
-``[hal]``)::
-
-    [hal]
-    backend = "upp"                      # a registry name (hal.registry)
-    [hal.options]                        # validated by the backend's Options model
-    path = "/dev/uio0"
-
-    [[hal.channels]]
-    kind = "counter"
-    name = "enc_rl"
-    role = "left_wheel"
-    bits = 24
-    address = 0                          # backend-specific: UPP counter number
-    max_speed_mps = 5.0                  # a faster apparent move is a counter_jump
-    [hal.channels.calibration]           # metres_per_count, or the encoder geometry:
-    wheel_radius_m = 0.1
-    pulses_per_rev = 500
-    gear_ratio = 1.0
-    edges_per_pulse = 4
-
-    [[hal.channels]]
-    kind = "code"
-    name = "gyro_z"
-    role = "yaw_rate"
-    bits = 10
-    address = 0                          # UPP A/D multiplexer channel
-    valid_min = -5.0                     # physical valid range, rad/s
-    valid_max = 5.0
-    saturation_margin_codes = 1          # codes 0..1 and 1022..1023 are 'saturated'
-    [hal.channels.calibration]           # scale/offset, or the ADC helper parameters:
-    v_ref = 5.0
-    volts_per_unit = 0.0067              # sensor sensitivity, V per rad/s
-    zero_volts = 2.5
-    unit = "rad/s"
+A new robot needs a config file, not code: ``[hal]`` names the backend (a registry name,
+:mod:`hal.registry`), its ``[hal.options]`` (validated by the backend's Options model) and
+one ``[[hal.channels]]`` table per role, with its ``[hal.channels.calibration]``
+(``configs/upp-emulator.toml`` has both calibration forms).
 
 Every model forbids unknown keys. :func:`parse_hal_config` turns pydantic's errors into a
 :class:`hal.errors.ConfigError` whose lines name the field path, the value and what was
@@ -50,6 +19,7 @@ from pathlib import Path
 from typing import Annotated, Any, Literal, TypeVar
 
 from pydantic import (
+    AfterValidator,
     BaseModel,
     ConfigDict,
     Field,
@@ -60,9 +30,19 @@ from pydantic import (
 
 from hal.calibration import CounterCalibration, LinearCalibration
 from hal.errors import ConfigError
-from hal.types import REQUIRED_ROLES, WHEEL_ROLES, ChannelKind, Role
+from hal.types import REQUIRED_ROLES, WHEEL_ROLES, Role
 
 _STRICT = ConfigDict(extra="forbid", frozen=True)
+
+
+def _finite_nonzero(value: float) -> float:
+    if not math.isfinite(value) or value == 0.0:
+        raise ValueError("must be finite and non-zero")
+    return value
+
+
+UnitScale = Annotated[float, AfterValidator(_finite_nonzero)]
+"""a channel option's ``unit_scale`` (physical value = source value * unit_scale)"""
 _Model = TypeVar("_Model", bound=BaseModel)
 
 MIN_METRES_PER_COUNT = 1e-9
@@ -195,13 +175,6 @@ class CodeCalibrationConfig(BaseModel):
     )
     unit: str = Field(default="", description="physical unit, e.g. 'rad/s'")
 
-    @field_validator("scale", "offset", "volts_per_unit", "zero_volts", "gain")
-    @classmethod
-    def _finite_nonzero(cls, value: float | None) -> float | None:
-        if value is not None and not math.isfinite(value):
-            raise ValueError("must be finite")
-        return value
-
     @field_validator("scale")
     @classmethod
     def _scale_magnitude(cls, value: float | None) -> float | None:
@@ -324,10 +297,6 @@ class CounterChannelConfig(_ChannelCommon):
         "(default and cap: half the range, 2**(bits-1) - 1)",
     )
 
-    @property
-    def channel_kind(self) -> ChannelKind:
-        return ChannelKind.COUNTER
-
     @model_validator(mode="after")
     def _jump_within_range(self) -> CounterChannelConfig:
         half = (1 << (self.bits - 1)) - 1
@@ -369,10 +338,6 @@ class CodeChannelConfig(_ChannelCommon):
         "analog sensor, never for a quantised bus signal that may rest on one value; at "
         "most 1 h",
     )
-
-    @property
-    def channel_kind(self) -> ChannelKind:
-        return ChannelKind.CODE
 
     @property
     def code_min(self) -> int:

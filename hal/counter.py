@@ -100,16 +100,6 @@ class CounterUnwrapper:
         self._suspect_raw: int | None = None
         self._suspect_t_ns = 0
 
-    @property
-    def primed(self) -> bool:
-        """True once a first raw value has been seen."""
-        return self._good_raw is not None
-
-    @property
-    def jump_limit(self) -> int:
-        """The static step limit in counts (before the speed limit)."""
-        return self._jump_limit
-
     def reset(self) -> None:
         """Forget everything: the next read starts a new count at 0."""
         self.count = 0

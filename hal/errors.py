@@ -24,10 +24,6 @@ class ReadTimeoutError(HalError, TimeoutError):
     """A raw read did not complete within its timeout."""
 
 
-class CounterFaultError(HalError):
-    """A counter jumped by more than half its range between two reads."""
-
-
 class DeviceLostError(DeviceError):
     """The device went away while open (unplugged card, bus gone for good).
 
@@ -45,10 +41,6 @@ class DecodeError(HalError, ValueError):
 
 class SequenceGapError(HalError):
     """A sequence counter skipped values: frames were lost between two reads."""
-
-
-class RegisterMapError(ConfigError):
-    """A register map does not fit its window, overlaps itself or is misaligned."""
 
 
 class AlignmentError(DeviceError):

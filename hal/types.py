@@ -7,7 +7,6 @@ Time is integer nanoseconds on the monotonic clock (``time.monotonic_ns``) every
 from __future__ import annotations
 
 import enum
-import math
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass, field
 from typing import Protocol, runtime_checkable
@@ -111,10 +110,6 @@ class Sample:
     def age_ns(self, now_ns: int) -> int:
         """How old this sample is at ``now_ns`` (monotonic ns)."""
         return now_ns - self.t_ns
-
-    @property
-    def is_finite(self) -> bool:
-        return math.isfinite(self.value)
 
 
 @runtime_checkable

@@ -84,7 +84,7 @@ from hal.can.errors import BusError, CanConfigError, FrameError
 from hal.can.mcu_emulator import McuEmulator, McuFaults
 from hal.can.replay import LogReplayer
 from hal.clock import WallClock, monotonic_ns
-from hal.config import CounterChannelConfig, HalConfig, validate_options
+from hal.config import CounterChannelConfig, HalConfig, UnitScale, validate_options
 from hal.types import Reason, Truth
 
 log = logging.getLogger("hal.can")
@@ -274,15 +274,8 @@ class CanChannelOptions(BaseModel):
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
-    unit_scale: float = Field(default=1.0, description="SI value = DBC value * unit_scale")
+    unit_scale: UnitScale = Field(default=1.0, description="SI value = DBC value * unit_scale")
     unit: str | None = Field(default=None, description="unit after unit_scale (default: DBC's)")
-
-    @field_validator("unit_scale")
-    @classmethod
-    def _finite_nonzero(cls, value: float) -> float:
-        if not math.isfinite(value) or value == 0.0:
-            raise ValueError("must be finite and non-zero")
-        return value
 
 
 @dataclass(frozen=True, slots=True)

@@ -99,16 +99,13 @@ def find_signal(message: Message, name: str) -> Signal:
 class SignalSpec:
     """One DBC signal as the backend uses it.
 
-    frame_id / message / signal: where it is. length_bytes: the message length the DBC
-    declares (frames of any other length are 'wrong_dlc'). bits / signed: the raw
-    integer's width and sign. factor / offset / unit: the DBC scaling.
+    frame_id / message / signal: where it is. bits / signed: the raw integer's width and
+    sign. factor / offset / unit: the DBC scaling.
     """
 
     frame_id: int
-    is_extended: bool
     message: str
     signal: str
-    length_bytes: int
     bits: int
     signed: bool
     factor: float
@@ -125,10 +122,6 @@ class SignalSpec:
     def calibration(self) -> LinearCalibration:
         """The DBC scaling, raw -> DBC unit (``raw * factor + offset``)."""
         return LinearCalibration(scale=self.factor, offset=self.offset, unit=self.unit)
-
-    @property
-    def is_unscaled(self) -> bool:
-        return self.factor == 1 and self.offset == 0
 
 
 def signal_spec(db: Database, address: str) -> SignalSpec:
@@ -150,10 +143,8 @@ def spec_of(message: Message, signal: Signal) -> SignalSpec:
     offset: Any = signal.offset
     return SignalSpec(
         frame_id=int(message.frame_id),
-        is_extended=bool(message.is_extended_frame),
         message=str(message.name),
         signal=str(signal.name),
-        length_bytes=int(message.length),
         bits=bits,
         signed=signed,
         factor=float(factor),

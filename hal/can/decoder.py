@@ -61,9 +61,6 @@ class FrameDecoder:
             key: m for key, m in known.items() if wanted is None or key[0] in wanted
         }
 
-    def message_for(self, frame_id: int, is_extended: bool = False) -> Message | None:
-        return self._known.get((frame_id, is_extended))
-
     def decode(self, msg: can.Message) -> DecodedFrame:
         """Decode ``msg`` or raise the FrameError naming what is wrong with it."""
         frame_id = msg.arbitration_id

@@ -18,7 +18,6 @@ From a shell::
 from __future__ import annotations
 
 import argparse
-import asyncio
 import contextlib
 import threading
 import time
@@ -164,28 +163,6 @@ class LogReplayer:
                         break
                 else:
                     self.stats.max_lag_s = max(self.stats.max_lag_s, -delay)
-            self._send(bus, msg)
-            last_rel = rel
-        self.stats.log_span_s = last_rel
-        self.stats.wall_s = time.perf_counter() - wall0
-        return self.stats
-
-    async def run_async(self) -> ReplayStats:
-        """Replay from an asyncio task (sleeps with ``asyncio.sleep``; as-fast-as-possible
-        yields to the loop every 256 frames)."""
-        wall0 = time.perf_counter()
-        last_rel = 0.0
-        for n, (rel, bus, msg) in enumerate(self.frames()):
-            if self._stop.is_set():
-                break
-            if self.speed is not None:
-                delay = wall0 + rel / self.speed - time.perf_counter()
-                if delay > 0.0005:
-                    await asyncio.sleep(delay)
-                else:
-                    self.stats.max_lag_s = max(self.stats.max_lag_s, -delay)
-            elif n % 256 == 0:
-                await asyncio.sleep(0)
             self._send(bus, msg)
             last_rel = rel
         self.stats.log_span_s = last_rel

@@ -40,13 +40,7 @@ _BITRATE_CODES = {f"S{i}" for i in range(10)}
 class AdapterStats:
     commands: int = 0
     errors: int = 0
-    opens: int = 0
-    closes: int = 0
     frames_to_host: int = 0
-    frames_dropped_closed: int = 0
-    frames_from_host: int = 0
-    bytes_to_host: int = 0
-    bytes_dropped: int = 0
 
 
 class SlcanAdapter:
@@ -154,13 +148,11 @@ class SlcanAdapter:
             while view:
                 try:
                     n = os.write(self._master, view)
-                except BlockingIOError:  # the host is not reading: drop, as an adapter does
-                    self.stats.bytes_dropped += len(view)
-                    return
-                except OSError:
+                except (
+                    OSError
+                ):  # BlockingIOError: the host is not reading; drop, as an adapter does
                     return
                 view = view[n:]
-            self.stats.bytes_to_host += len(data)
 
     @staticmethod
     def encode_frame(msg: can.Message) -> bytes:
@@ -176,7 +168,6 @@ class SlcanAdapter:
         """A frame arrived from the CAN bus: forward it to the host if the channel is
         open (error frames have no slcan form and are dropped)."""
         if not self.is_open or msg.is_error_frame:
-            self.stats.frames_dropped_closed += 1
             return
         self.write_raw(self.encode_frame(msg))
         self.stats.frames_to_host += 1
@@ -248,11 +239,8 @@ class SlcanAdapter:
                 return _ERR
             self.is_open = True
             self.listen_only = op == "L"
-            self.stats.opens += 1
             return _OK
         if op == "C":
-            if self.is_open:
-                self.stats.closes += 1
             self.is_open = False
             return _OK
         if cmd in _BITRATE_CODES or (op == "s" and len(cmd) == 5):
@@ -295,5 +283,4 @@ class SlcanAdapter:
                 data=data,
             )
         )
-        self.stats.frames_from_host += 1
         return b"Z\r" if extended else b"z\r"

@@ -56,6 +56,7 @@ from hal.config import (
     CodeChannelConfig,
     CounterChannelConfig,
     HalConfig,
+    UnitScale,
     validate_options,
 )
 from hal.errors import DecodeError
@@ -161,15 +162,10 @@ class RosbagChannelOptions(BaseModel):
     resolution: float = Field(
         default=1e-6, gt=0.0, description="code channels: field units per code"
     )
-    unit_scale: float = Field(default=1.0, description="physical value = field value * unit_scale")
+    unit_scale: UnitScale = Field(
+        default=1.0, description="physical value = field value * unit_scale"
+    )
     unit: str = Field(default="", description="unit after unit_scale (rad/s, m/s^2, m/s)")
-
-    @field_validator("unit_scale")
-    @classmethod
-    def _finite_nonzero(cls, value: float) -> float:
-        if not math.isfinite(value) or value == 0.0:
-            raise ValueError("must be finite and non-zero")
-        return value
 
 
 class _Binding:
