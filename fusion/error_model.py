@@ -504,7 +504,6 @@ class FilterState(NamedTuple):
     rest: RestAccumulator = _NO_REST  # quiet ticks awaiting the zero-velocity update
     held_left_m: float = 0.0  # the last tick at rest's wheel travel, held back, m
     held_right_m: float = 0.0
-    held_turn_rad: float = 0.0  # ... and its gyro turn, rad
 
 
 class FusionOutput(NamedTuple):
@@ -984,18 +983,20 @@ def step(
         state, frame, wheels_ok, params, dt
     )
     at_rest = wheels_still and abs(yaw_rate) < params.rest_max_rate_rps
-    held_left = held_right = held_turn = 0.0
+    held_left = held_right = 0.0
     if at_rest:
         # Standing (both wheels within a count and the crawl allowance, the gyro quiet):
-        # the vehicle does not move, so what the encoders show is their dither and the
-        # gyro's rate its noise and residual bias. The dead reckoning holds still, and
-        # the distance with it (issue 16: integrating the dither crept the position by
-        # centimetres and the distance by 0.45 mm/s over a 9-minute stop); the
-        # covariance is propagated with the same zero motion (below).
-        # Only the tick just before a start is real motion (the detector sees the start
-        # one tick late): each tick's travel and turn are held back one tick and dropped
-        # when the next tick still stands.
-        held_left, held_right, held_turn = d_left, d_right, yaw_rate * dt
+        # the vehicle does not move, so what the encoders show is their dither. The
+        # wheels' dead reckoning holds still, and the distance with it (issue 16:
+        # integrating the dither crept the position by centimetres and the distance by
+        # 0.45 mm/s over a 9-minute stop). Only the tick just before a start is real
+        # motion (the detector sees a start one tick late): each standing tick's travel
+        # is held back one tick and dropped when the next tick still stands.
+        # The gyro heading still integrates (its noise and residual bias are errors the
+        # covariance carries and the stop's bias update corrects); holding it too, with
+        # the covariance to match, left bench.accuracy's phi 5 NEES at 1.95, below its
+        # band [2.02, 4.16] (2.08 as here), and the Husky 1.1 m further off (7.45 m).
+        held_left, held_right = d_left, d_right
         d_left = d_right = speed = 0.0
     elif state.at_rest:
         # Leaving rest: the last standing tick's travel goes back in.
@@ -1088,12 +1089,6 @@ def step(
         1.0 if gyro_ok else params.deweight_factor,
         1.0 if accel_ok else params.deweight_factor,
     )
-    if at_rest:
-        # the gyro heading is held at rest (above): the bias and scale errors and the
-        # rate noise do not reach it either, or the stop's bias measurement would
-        # "correct" a heading that never integrated them (F and Q are this tick's own)
-        F[S.TH_G, S.B_G] = F[S.TH_G, S.S_G] = 0.0
-        Q[S.TH_G, S.TH_G] = 0.0
     P = kalman.predict_covariance(state.P, F, Q)
     if blind:
         # Held still while it may be moving at up to the speed it had: the position's
@@ -1108,10 +1103,8 @@ def step(
         # first tick's wheel speed (0 for a robot that starts at rest), not from zero.
         solutions = solutions._replace(v_a=speed)
     solutions = propagate_solutions(
-        solutions, geometry, dt, d_left, d_right, track, 0.0 if at_rest else yaw_rate, accel_x
+        solutions, geometry, dt, d_left, d_right, track, yaw_rate, accel_x
     )
-    if state.at_rest and not at_rest:
-        solutions = solutions._replace(theta_g=solutions.theta_g + state.held_turn_rad)
 
     # --- accumulate the averaged aids ---------------------------------------------------
     acc = state.period
@@ -1271,7 +1264,6 @@ def step(
         rest,
         held_left,
         held_right,
-        held_turn,
     )
     pose = Pose2D(
         frame.t_ns, solutions.x_e, solutions.y_e, solutions.theta_g + yaw_rate * heading_delay_s
