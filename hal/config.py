@@ -450,12 +450,7 @@ def format_validation_error(exc: ValidationError, *, root: str = "hal", source: 
 
 def parse_hal_config(data: Mapping[str, Any], *, root: str = "hal", source: str = "") -> HalConfig:
     """Validate a mapping (the ``[hal]`` table) or raise :class:`ConfigError`."""
-    try:
-        return HalConfig.model_validate(dict(data))
-    except ValidationError as exc:
-        raise ConfigError(
-            "invalid HAL configuration:\n" + format_validation_error(exc, root=root, source=source)
-        ) from exc
+    return validate_options(HalConfig, data, root=root, what="HAL configuration", source=source)
 
 
 def load_hal_config(path: str | Path, *, table: str | None = "hal") -> HalConfig:
@@ -485,6 +480,7 @@ def validate_options(
     root: str = "hal.options",
     what: str = "backend options",
     error: type[ConfigError] = ConfigError,
+    source: str = "",
 ) -> _Model:
     """Validate an options mapping (a backend's ``[hal.options]``, a channel's
     ``options``) with its pydantic model, or raise ``error`` ("invalid <what>:" and one
@@ -492,4 +488,5 @@ def validate_options(
     try:
         return model.model_validate(dict(options))
     except ValidationError as exc:
-        raise error(f"invalid {what}:\n" + format_validation_error(exc, root=root)) from exc
+        lines = format_validation_error(exc, root=root, source=source)
+        raise error(f"invalid {what}:\n{lines}") from exc

@@ -126,9 +126,6 @@ class LogReplayer:
 
     def send(self, bus: can.BusABC, msg: can.Message) -> None:
         """Send one frame (counted; a send error is counted, not raised)."""
-        self._send(bus, msg)
-
-    def _send(self, bus: can.BusABC, msg: can.Message) -> None:
         try:
             bus.send(msg)
         except can.CanError:
@@ -163,7 +160,7 @@ class LogReplayer:
                         break
                 else:
                     self.stats.max_lag_s = max(self.stats.max_lag_s, -delay)
-            self._send(bus, msg)
+            self.send(bus, msg)
             last_rel = rel
         self.stats.log_span_s = last_rel
         self.stats.wall_s = time.perf_counter() - wall0

@@ -1,34 +1,28 @@
 """A UPP-style card emulator: a separate process that plays the card's logic on a
 shared-memory register file, fed by the virtual robot.
 
-Run it as ``python -m hal.upp.emulator --shm /dev/shm/posd-upp --mode wall`` and point the
-``upp`` backend at the same file (``io = "mmap"``, ``path = "/dev/shm/posd-upp"``): the
-backend then takes exactly the code path it takes on a real card. The emulator polls the
-command registers (every ``--poll-us`` when idle, default 100 us, and without sleeping
-for ``--burst-us``, default 500 us, after a command or a stepped-mode step, since a driver
-issues its commands in a burst) and reacts as the card would (register map:
-:mod:`hal.upp.regmap`):
+Run ``python -m hal.upp.emulator --shm /dev/shm/posd-upp --mode wall`` and point the ``upp``
+backend at the same file (``io = "mmap"``): the backend then takes exactly the code path it
+takes on a real card. The emulator polls the command registers (every ``--poll-us`` when
+idle, and without sleeping for ``--burst-us`` after a command or a step, since a driver
+issues its commands in a burst) and reacts as the card would (:mod:`hal.upp.regmap`):
+CNT_CSR LATCH copies every live counter into its latch bytes and CLEAR zeroes them, then
+DONE is set; ADC_CSR SOC samples the input selected by ADC_MUX and after
+``--conversion-us`` writes DATA_LO/DATA_HI and sets EOC.
 
-- CNT_CSR LATCH: copies every live counter into its latch bytes, then sets DONE;
-  CLEAR zeroes the live counters, then sets DONE.
-- ADC_CSR SOC: samples the input selected by ADC_MUX at that instant, and after
-  ``--conversion-us`` (default 20 us) writes DATA_LO/DATA_HI and sets EOC.
+Simulated time:
 
-Simulated time (two modes):
-
-- ``wall`` (default, the daemon's mode): sample k of the simulator (10 ms grid) becomes
-  current at ``t0 + k * 10 ms`` on the emulator's monotonic clock; if the emulator falls
-  behind it catches up sample by sample, so no count is lost. The A/D inputs are held
-  between samples (zero-order hold), like the analog anti-alias filter outputs sampled by
-  a card; the counters count continuously, as a card's counters count edges as they come:
-  a latch at time t between samples k and k+1 reads the count interpolated linearly
-  (floored) between the two, so two latches a few ms apart differ by a few ms of motion
-  (with counts that moved in whole 10 ms samples, reads 1.5 ms apart across a sample
-  boundary stepped ~96 counts at 1 m/s, over the 5 m/s limit of 73: ``counter_jump``).
-  The simulator is therefore sampled one sample ahead.
-- ``stepped`` (tests, benchmarks): simulated time advances only when the controller writes
-  a larger value to the emulator page's TICK_REQ register; the emulator takes samples
-  until it has taken that many and echoes the count in TICK_ACK. Deterministic.
+- ``wall`` (the daemon's mode): sample k of the simulator (10 ms grid) becomes current at
+  ``t0 + k * 10 ms`` on the emulator's monotonic clock (falling behind, it catches up sample
+  by sample, so no count is lost). The A/D inputs are held between samples, like the
+  anti-alias filter outputs a card samples; the counters count continuously, as a card's
+  count edges as they come: a latch between samples k and k+1 reads the count interpolated
+  (floored) between the two, so the simulator is sampled one sample ahead. (With counts
+  moving in whole 10 ms samples, reads 1.5 ms apart across a sample boundary stepped ~96
+  counts at 1 m/s, over the 5 m/s limit of 73: ``counter_jump``.)
+- ``stepped`` (tests, benchmarks): time advances only when the controller raises the
+  emulator page's TICK_REQ; the emulator takes samples up to it and echoes the count in
+  TICK_ACK. Deterministic.
 
 Emulator page (not part of the card's map; the backend never touches it), at
 :func:`emulator_page_offset` (0x100 for the default map), u32 little-endian unless noted::
@@ -41,12 +35,10 @@ Emulator page (not part of the card's map; the backend never touches it), at
     +0x18 f64 x_m, +0x20 y_m, +0x28 theta_rad, +0x30 speed_mps, +0x38 yaw_rate_rps
           (simulated truth of the current sample, for tests and evaluation only)
 
-Faults (for tests): ``--never-eoc`` (conversions never end), ``--counter-glitch
-SAMPLE:COUNTER:DELTA[:persist]`` (the latch of that sample reads DELTA counts off, or the
-live counter keeps the offset), ``--stuck-code INPUT:CODE``, ``--bad-high-byte INPUT``
-(DATA_HI has bits above the converter's width set), ``--vanish-at SAMPLE`` (the card
-disappears: every register reads 0xFF, nothing answers).
-
+Faults (for tests): ``--never-eoc``, ``--counter-glitch SAMPLE:COUNTER:DELTA[:persist]``
+(that sample's latch reads DELTA counts off, or the live counter keeps the offset),
+``--stuck-code INPUT:CODE``, ``--bad-high-byte INPUT`` (DATA_HI bits above the converter's
+width set), ``--vanish-at SAMPLE`` (every register reads 0xFF, nothing answers).
 :class:`EmulatorProcess` starts, steps and stops the emulator from a test or benchmark.
 """
 
@@ -539,29 +531,24 @@ def _default_register_parent() -> Path | None:
 
 
 class EmulatorProcess:
-    """Start the emulator as a separate process, step it, read its truth, stop it.
-
+    """Start the emulator as a separate process, step it, read its truth, stop it:
     ``with EmulatorProcess("/dev/shm/posd-test", mode="stepped") as emu: emu.step()``.
 
-    The register file lives in a fresh directory only this user can enter
-    (``tempfile.mkdtemp``, mode 0700, beside ``shm_path`` or in ``/dev/shm``), as
-    :data:`REGISTER_FILE_NAME`; the emulator process creates it with
-    ``O_CREAT | O_EXCL | O_NOFOLLOW`` and mode 0600 (:func:`create_register_file`).
-    ``shm_path`` (optional) is the name the backend is configured with: once the emulator
-    is ready it is made a symlink to that file, by an atomic rename of a link made in the
+    The register file is :data:`REGISTER_FILE_NAME` in a fresh 0700 directory
+    (``tempfile.mkdtemp``, beside ``shm_path`` or in ``/dev/shm``), created by the emulator
+    with ``O_CREAT | O_EXCL | O_NOFOLLOW`` and mode 0600 (:func:`create_register_file`).
+    ``shm_path`` (optional) is the name the backend is configured with: once the emulator is
+    ready it becomes a symlink to that file, by an atomic rename of a link made in the
     private directory, so a name in a shared directory is never opened, truncated or
     written through. Something already at ``shm_path`` is refused with
-    :class:`EmulatorError`, unless it is what a crashed run leaves (a dangling symlink, or
-    a register file of this user of the emulator's size) or another emulator's link of
-    this user (a second run on the same config: the first keeps the file it has open,
-    and its :meth:`stop` leaves the new link alone). :attr:`path` is what a backend
-    opens; :meth:`stop` removes the link, the file and the directory.
+    :class:`EmulatorError`, unless it is what a crashed run leaves (a dangling symlink, or a
+    register file of this user of the emulator's size) or another emulator's link of this
+    user (a second run on the same config: the first keeps its open file, and its
+    :meth:`stop` leaves the new link alone). :meth:`stop` removes link, file and directory.
 
-    Why a private directory and not an anonymous memfd handed to the child: the backend
-    keeps the code path of a real card, a named file it maps like ``/dev/uioN``, and the
-    file works across processes (a backend or tool in another process of this user, the
-    command-line emulator) with nothing but file permissions; a memfd reaches only the
-    processes that inherit it, or others through ``/proc/PID/fd`` links.
+    Why not an anonymous memfd handed to the child: the backend keeps the code path of a
+    real card (a named file it maps like ``/dev/uioN``), and the file works across
+    processes of this user with nothing but file permissions.
     """
 
     def __init__(

@@ -23,6 +23,7 @@ import mmap
 import os
 import stat
 import sys
+from functools import partialmethod
 from pathlib import Path
 from typing import Protocol, runtime_checkable
 
@@ -266,23 +267,12 @@ class PortRegisterIO(_Checked):
                 f"{self.name}: port write at +0x{offset:x} wrote {written} of {width} bytes"
             )
 
-    def read8(self, offset: int) -> int:
-        return self._read(offset, 1)
-
-    def read16(self, offset: int) -> int:
-        return self._read(offset, 2)
-
-    def read32(self, offset: int) -> int:
-        return self._read(offset, 4)
-
-    def write8(self, offset: int, value: int) -> None:
-        self._write(offset, value, 1)
-
-    def write16(self, offset: int, value: int) -> None:
-        self._write(offset, value, 2)
-
-    def write32(self, offset: int, value: int) -> None:
-        self._write(offset, value, 4)
+    read8 = partialmethod(_read, width=1)
+    read16 = partialmethod(_read, width=2)
+    read32 = partialmethod(_read, width=4)
+    write8 = partialmethod(_write, width=1)
+    write16 = partialmethod(_write, width=2)
+    write32 = partialmethod(_write, width=4)
 
     def close(self) -> None:
         if not self._closed:

@@ -34,16 +34,10 @@ from __future__ import annotations
 
 from typing import ClassVar, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from hal.base import Backend, ChannelConfig, CounterChannel, RawReader, RawReading
-from hal.calibration import CounterCalibration, LinearCalibration
-from hal.config import (
-    CodeChannelConfig,
-    CounterChannelConfig,
-    HalConfig,
-    format_validation_error,
-)
+from hal.base import Backend, Calibration, ChannelConfig, CounterChannel, RawReader, RawReading
+from hal.config import CodeChannelConfig, CounterChannelConfig, HalConfig, validate_options
 from hal.errors import ConfigError
 from hal.types import WHEEL_ROLES, Role, Truth
 from hal.virtual.params import SimulatorParams
@@ -163,13 +157,9 @@ class VirtualBackend(Backend):
             )
         data["encoder"]["counter_bits"] = counter_bits.pop()
         data["adc"]["bits"] = adc_bits.pop()
-        try:
-            return SimulatorParams.model_validate(data)
-        except ValidationError as exc:
-            raise ConfigError(
-                "invalid simulator parameters:\n"
-                + format_validation_error(exc, root="hal.options.params")
-            ) from exc
+        return validate_options(
+            SimulatorParams, data, root="hal.options.params", what="simulator parameters"
+        )
 
     def _pick_scenario(self) -> Scenario:
         opts = self.options
@@ -189,9 +179,7 @@ class VirtualBackend(Backend):
     def _close(self) -> None:
         self.robot = None
 
-    def _nominal_calibration(
-        self, config: CounterChannelConfig | CodeChannelConfig
-    ) -> CounterCalibration | LinearCalibration | None:
+    def _nominal_calibration(self, config: ChannelConfig) -> Calibration | None:
         if isinstance(config, CounterChannelConfig):
             return self.params.nominal_counter_calibration()
         if config.role is Role.YAW_RATE:

@@ -473,28 +473,27 @@ class SimulatorParams(_Frozen):
 
     def nominal_gyro_calibration(self) -> LinearCalibration:
         """ADC code -> rad/s with the nominal scale factor and the nominal zero (2.5 V)."""
-        amp = self.gyro_amplifier
         volts_per_rps = self.gyro.scale_factor_v_per_dps * 180.0 / math.pi
-        zero_pin_v = amp.centre_v + amp.gain * (self.gyro.zero_rate_v - amp.input_zero_v)
-        return LinearCalibration.adc(
-            bits=self.adc.bits,
-            v_ref=self.adc.v_ref,
-            volts_per_unit=volts_per_rps,
-            zero_volts=zero_pin_v,
-            gain=amp.gain,
-            unit="rad/s",
+        return self._adc_calibration(
+            self.gyro_amplifier, volts_per_rps, self.gyro.zero_rate_v, "rad/s"
         )
 
     def _accel_calibration(self, amp: AmplifierParams) -> LinearCalibration:
         volts_per_mps2 = self.accel.sensitivity_v_per_g / self.gravity_mps2
-        zero_pin_v = amp.centre_v + amp.gain * (self.accel.zero_g_v - amp.input_zero_v)
+        return self._adc_calibration(amp, volts_per_mps2, self.accel.zero_g_v, "m/s^2")
+
+    def _adc_calibration(
+        self, amp: AmplifierParams, volts_per_unit: float, zero_v: float, unit: str
+    ) -> LinearCalibration:
+        """The sensor's zero output ``zero_v`` through the amplifier is the pin's zero."""
+        zero_pin_v = amp.centre_v + amp.gain * (zero_v - amp.input_zero_v)
         return LinearCalibration.adc(
             bits=self.adc.bits,
             v_ref=self.adc.v_ref,
-            volts_per_unit=volts_per_mps2,
+            volts_per_unit=volts_per_unit,
             zero_volts=zero_pin_v,
             gain=amp.gain,
-            unit="m/s^2",
+            unit=unit,
         )
 
     def nominal_accel_x_calibration(self) -> LinearCalibration:

@@ -184,14 +184,7 @@ class SimulationRun:
         """Sample ``k`` as a :class:`RawReading` (equal to what the streaming robot gave)."""
         truth = TruthSample(**{name: float(getattr(self.truth, name)[k]) for name in _TRUTH_FIELDS})
         return RawReading(
-            index=int(self.index[k]),
-            t_ns=int(self.t_ns[k]),
-            counts_left=int(self.counts_left[k]),
-            counts_right=int(self.counts_right[k]),
-            gyro_code=int(self.gyro_code[k]),
-            accel_x_code=int(self.accel_x_code[k]),
-            accel_y_code=int(self.accel_y_code[k]),
-            truth=truth,
+            **{name: int(getattr(self, name)[k]) for name in _RAW_FIELDS}, truth=truth
         )
 
 
@@ -697,16 +690,7 @@ class VirtualRobot:
         b, k = self._buffer, self._pos
         self._pos += 1
         truth = TruthSample(**{name: float(b[name][k]) for name in _TRUTH_FIELDS})
-        reading = RawReading(
-            index=int(b["index"][k]),
-            t_ns=int(b["t_ns"][k]),
-            counts_left=int(b["counts_left"][k]),
-            counts_right=int(b["counts_right"][k]),
-            gyro_code=int(b["gyro_code"][k]),
-            accel_x_code=int(b["accel_x_code"][k]),
-            accel_y_code=int(b["accel_y_code"][k]),
-            truth=truth,
-        )
+        reading = RawReading(**{name: int(b[name][k]) for name in _RAW_FIELDS}, truth=truth)
         self._last_t_ns = reading.t_ns
         return reading
 
