@@ -1,11 +1,9 @@
 """Monotonic time and its mapping to wall time.
 
 Every sample is stamped with ``time.monotonic_ns()`` (integer ns): it never jumps, so
-intervals and deadlines are exact. Wall time (``time.time_ns()``, ns since the Unix
-epoch) is only needed to label logs; :class:`WallClock` reads both clocks once, at
-construction (the daemon makes one at start), and maps every later monotonic stamp
-with that fixed offset. An NTP step after start therefore does not bend the recorded
-time axis; it shows up only as a difference against the system's wall clock.
+intervals and deadlines are exact. Wall time only labels logs: :class:`WallClock` reads
+both clocks once (the daemon at start) and maps every later stamp with that fixed offset,
+so an NTP step after start does not bend the recorded time axis.
 """
 
 from __future__ import annotations
@@ -21,11 +19,8 @@ def monotonic_ns() -> int:
 
 @dataclass(frozen=True, slots=True)
 class WallClock:
-    """A fixed monotonic -> wall-time mapping captured once.
-
-    monotonic_at_start_ns / wall_at_start_ns: the two clocks read back to back (the
-    pair with the smallest bracket of three tries, so the offset is good to a few us).
-    """
+    """A fixed monotonic -> wall-time mapping: the two clocks read back to back (the pair
+    with the smallest bracket of three tries, so the offset is good to a few us)."""
 
     monotonic_at_start_ns: int
     wall_at_start_ns: int

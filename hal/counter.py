@@ -1,30 +1,19 @@
 """Counter roll-over unwrapping with jump detection and recovery.
 
-A hardware counter of ``bits`` width holds the low bits of the true count. Between two
-reads the HAL takes the step modulo ``2**bits`` as a signed value in
-``[-2**(bits-1), 2**(bits-1))`` and adds it to a signed 64-bit cumulative count that starts
-at 0 on the first read. That is exact as long as the true step between two reads stays
-below half the range.
+Between two reads the step of a ``bits``-wide counter is taken modulo ``2**bits`` as a
+signed value and added to a signed 64-bit cumulative count (0 at the first read): exact
+while the true step stays below half the range. A step is refused as a ``counter_jump``
+(the count holds its last good value) when its magnitude exceeds ``max_jump_counts``
+(default and cap ``2**(bits-1) - 1``: a larger step cannot be told from a roll-over the
+other way), when it implies a speed above ``max_speed_mps`` since the last good read
+(``ceil(max_speed_mps * dt / metres_per_count) + 1`` counts), or when it would overflow
+the 64-bit count (only with very wide counters).
 
-A step the HAL cannot trust is refused as a ``counter_jump`` (the sample is invalid, the
-cumulative count holds its last good value):
-
-- its magnitude exceeds ``max_jump_counts`` (default and cap: half the range minus one,
-  ``2**(bits-1) - 1``; a larger step cannot be told from a roll-over the other way), or
-- it implies a wheel speed above ``max_speed_mps`` over the time since the last good
-  read: the limit is ``ceil(max_speed_mps * dt / metres_per_count) + 1`` counts.
-
-A step that would take the cumulative count outside the signed 64-bit range is refused
-too (only reachable with very wide counters: at 10**6 counts/s a 64-bit count lasts
-292,000 years).
-
-Recovery (the state never wedges): a refused raw value is remembered as a *suspect*. On
-the next read, a step that is plausible from the last good value means the jump was a
-one-off glitch (a torn read, a noise pulse) and counting continues from the good value.
-A step that is plausible only from the suspect means the counter really moved to a new
-base (a reset, a re-powered card): the HAL re-bases on the suspect without adding the
-jump itself, adds the plausible step since, and the sample is valid again. Either way
-exactly one sample is lost per glitch, and two consecutive implausible values re-base.
+Recovery (the state never wedges): a refused value is kept as a *suspect*. If the next
+step is plausible from the last good value, the jump was a glitch (a torn read, a noise
+pulse) and counting goes on; if it is plausible only from the suspect, the counter really
+moved to a new base (a reset, a re-powered card) and the count re-bases on the suspect
+without the jump itself. Either way exactly one sample is lost per glitch.
 """
 
 from __future__ import annotations

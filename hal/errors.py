@@ -1,7 +1,5 @@
-"""Exception tree of :mod:`hal`, rooted in :class:`HalError`.
-
-Driver errors (OSError, can.CanError, ...) are wrapped with ``raise ... from exc``.
-"""
+"""Exception tree of :mod:`hal`, rooted in :class:`HalError`; driver errors (OSError,
+can.CanError, ...) are wrapped with ``raise ... from exc``."""
 
 
 class HalError(Exception):

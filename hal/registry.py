@@ -1,15 +1,8 @@
 """Backend registry: names -> ``"module:Class"``, imported lazily (python-can's
-``can/interfaces/__init__.py`` model).
-
-Built-in backends are listed in :data:`BUILTIN_BACKENDS`; third-party packages register
-more through the entry-point group ``posd.hal.backends`` (``name = "module:Class"``),
-e.g. in their ``pyproject.toml``::
-
-    [project.entry-points."posd.hal.backends"]
-    mybackend = "mypkg.hal:MyBackend"
-
-A built-in name wins over an entry point of the same name. Nothing is imported until a
-backend is asked for by name, so a missing optional driver only matters to its users.
+``can/interfaces/__init__.py`` model), so a missing optional driver only matters to its
+users. Besides :data:`BUILTIN_BACKENDS`, packages register backends in the entry-point
+group ``posd.hal.backends`` (``[project.entry-points."posd.hal.backends"]``, ``mybackend =
+"mypkg.hal:MyBackend"``); a built-in name wins over an entry point of the same name.
 """
 
 from __future__ import annotations
@@ -54,12 +47,9 @@ def known_backends() -> list[str]:
 
 
 def resolve_backend(name: str) -> type[Backend]:
-    """Import and return the backend class registered as ``name``.
-
-    Raises :class:`BackendNotFoundError` (listing the known names) for an unknown name,
-    and :class:`ConfigError` when the registered target cannot be imported or is not a
-    :class:`hal.base.Backend` subclass.
-    """
+    """Import and return the backend class registered as ``name``: BackendNotFoundError
+    (listing the known names) for an unknown name, ConfigError for a target that cannot
+    be imported or is not a :class:`hal.base.Backend`."""
     targets = backend_targets()
     target = targets.get(name)
     if target is None:

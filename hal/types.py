@@ -77,23 +77,15 @@ class Reason(enum.StrEnum):
 class Sample:
     """One reading of one channel.
 
-    channel: the configured channel name.
-    role: what it measures.
-    kind: counter or code.
-    raw: the raw integer as read (count of ``bits`` width, or code); None when no raw
-        value was obtained (timeout, device error, nothing received yet).
-    value: physical value: metres of cumulative wheel travel for a counter
-        (``count * metres_per_count``), the calibrated unit for a code (rad/s, m/s^2,
-        m/s, rad); a saturated or out-of-range code keeps its calibrated value (for the
-        log). NaN when there is no usable raw value (none was read, or the code is
-        impossible for its bit width). For an invalid counter sample this holds the last
-        good cumulative travel.
-    t_ns: when the raw value was taken, monotonic ns.
-    valid: True iff ``reason is Reason.OK``.
-    reason: why it is (in)valid.
+    raw: the raw integer as read (count of ``bits`` width, or code); None when none was
+        obtained (timeout, device error, nothing received yet).
+    value: metres of cumulative wheel travel for a counter (``count * metres_per_count``;
+        the last good travel when invalid), the calibrated unit for a code (rad/s, m/s^2,
+        m/s, rad; a saturated or out-of-range code keeps it, for the log), NaN without a
+        usable raw value.
+    t_ns: when the raw value was taken, monotonic ns. valid: ``reason is Reason.OK``.
     count: counters only: the unwrapped, signed 64-bit cumulative count (the last good
-        one when the sample is invalid); None for code channels.
-    detail: a human-readable explanation for an invalid sample ("" when valid).
+        one when invalid). detail: why it is invalid ("" when valid).
     """
 
     channel: str
@@ -132,13 +124,9 @@ class Truth(Protocol):
 
 @dataclass(frozen=True, slots=True)
 class Snapshot:
-    """All configured channels read for one tick.
-
-    t_ns: the tick time the snapshot was requested for, monotonic ns.
-    samples: one sample per configured role (do not mutate).
-    truth: simulated ground truth at ``t_ns`` (virtual backends), else None.
-    read_ns: how long :meth:`hal.base.Backend.read_all` took, ns.
-    """
+    """All configured channels read for one tick: ``t_ns`` the tick time asked for
+    (monotonic ns), one sample per role, the simulated truth at ``t_ns`` (else None), and
+    how long :meth:`hal.base.Backend.read_all` took (``read_ns``)."""
 
     t_ns: int
     samples: Mapping[Role, Sample]

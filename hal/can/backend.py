@@ -152,14 +152,13 @@ class CanMessageOptions(BaseModel):
 
 
 class CanReplayOptions(BaseModel):
-    """``[hal.options.replay]``: the bus is fed from a recorded log (a vehicle without the
-    vehicle). Needs ``interface = "virtual"``: a LogReplayer sends the log's
-    ``log_channel`` frames onto the backend's channel, through python-can like any sender.
+    """``[hal.options.replay]``: a LogReplayer sends a recorded log's ``log_channel`` frames
+    onto the backend's ``virtual`` channel, through python-can like any sender.
 
     speed: 1.0 = the recorded timing (a thread started at open); 0 = as fast as possible.
-    lockstep: offline mode: no thread; each ``read_all(t_ns)`` first sends every frame
-    recorded at or before ``t_ns`` (log clock, ns) and waits for the listener to have
-    them. Needs ``time_source = "frame"``; tick from :attr:`CanBackend.replay_start_ns`.
+    lockstep: offline, no thread: each ``read_all(t_ns)`` first sends every frame recorded
+    at or before ``t_ns`` (log clock) and waits for the listener to have them (needs
+    ``time_source = "frame"``; tick from :attr:`CanBackend.replay_start_ns`).
     """
 
     model_config = ConfigDict(extra="forbid", frozen=True)
@@ -173,12 +172,10 @@ class CanReplayOptions(BaseModel):
 
 
 class CanMcuEmulatorOptions(BaseModel):
-    """``[hal.options.mcu_emulator]``: run the robot's microcontroller emulator
-    (:mod:`hal.can.mcu_emulator`, the simulator behind it) inside the backend, in real
-    time, so a config is self-contained for CI. With ``interface = "virtual"`` it sends on
-    the backend's channel; with ``interface = "slcan"`` it starts an emulated slcan
-    adapter on a pty symlinked at the backend's ``channel``. The simulator's truth becomes
-    the backend's truth (logging and evaluation only)."""
+    """``[hal.options.mcu_emulator]``: run the MCU emulator (:mod:`hal.can.mcu_emulator`)
+    inside the backend in real time, so a config is self-contained for CI: on the
+    ``virtual`` channel, or behind an emulated slcan adapter on a pty symlinked at
+    ``channel``. Its simulator's truth is the backend's truth."""
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
@@ -280,12 +277,10 @@ class CanChannelOptions(BaseModel):
 
 @dataclass(frozen=True, slots=True)
 class SignalUpdate:
-    """One decoded signal of one received frame (``drain_updates``; off by default).
-
-    frame_index: 1-based count of frames received. t_ns: the frame's stamp (time_source).
-    raw: the raw integer. dbc_value: ``raw * factor + offset`` (equals cantools' scaled
-    decode). value: in the channel's unit (``dbc_value * unit_scale`` or its calibration).
-    gap: the frame followed a sequence gap."""
+    """One decoded signal of one received frame (``drain_updates``; off by default):
+    ``frame_index`` counts frames from 1, ``dbc_value`` is ``raw * factor + offset``
+    (cantools' scaled decode), ``value`` is in the channel's unit, ``gap``: the frame
+    followed a sequence gap."""
 
     frame_index: int
     t_ns: int
@@ -338,12 +333,10 @@ class _MessageState:
 
 
 class _GuardedBus(can.BusABC):
-    """Wraps the real bus so that nothing a driver raises kills python-can's reader thread.
-
-    A malformed line (python-can's slcan parser raises ValueError/IndexError on garbage,
-    and a UnicodeDecodeError inside a CanOperationError on non-ASCII bytes) is counted and
-    skipped; any other exception marks the bus failed and wakes the supervisor, after
-    which recv returns nothing until the bus is replaced. ``fileno`` is not offered, so the
+    """Wraps the real bus so that nothing a driver raises kills python-can's reader thread:
+    a malformed line (python-can's slcan parser raises ValueError/IndexError on garbage, a
+    CanOperationError from a UnicodeDecodeError on non-ASCII bytes) is counted and skipped;
+    any other exception marks the bus failed and wakes the supervisor. No ``fileno``, so the
     Notifier always uses its reader thread (and dispatches into the loop when it has one).
     """
 
@@ -766,19 +759,16 @@ class CanBackend(Backend):
         return "lockstep" if replay.lockstep else "timed"
 
     def exhausted(self) -> bool:
-        """True once the configured replay (``hal.options.replay``) has sent the last
-        frame of its log (window) and a read has taken it in: in lockstep from the read
-        that sent it; in a timed replay from the first read that found every frame the
-        replayer sent received and none left pending (frames lost on the bus would hold
-        that off forever: then from the first read ``REPLAY_DELIVERY_GRACE_NS`` after the
-        last send). False on a live bus, and for a replay stopped before its end."""
+        """True once the replay has sent the last frame of its log (window) and a read took
+        it in: in lockstep from the read that sent it; timed, from the first read that found
+        every sent frame received and none pending, or (frames lost on the bus) the first
+        read ``REPLAY_DELIVERY_GRACE_NS`` after the last send. False on a live bus."""
         return self._replay_exhausted
 
     def log_time_ns(self, t_ns: int) -> int | None:
-        """The replayed log's clock (ns) at tick time ``t_ns``: ``t_ns`` itself in a
-        lockstep replay (ticks are log times), the replay thread's mapping in a timed one;
-        None without a replay (or as fast as possible). For ground truth keyed on the
-        log's clock (services.truth); never used for sensor data."""
+        """The replayed log's clock (ns) at tick time ``t_ns`` (lockstep: ``t_ns`` itself;
+        timed: the replay thread's mapping; else None), for ground truth keyed on the log's
+        clock (services.truth), never for sensor data."""
         replayer = self._replayer
         if replayer is None:
             return None
@@ -1156,10 +1146,9 @@ class CanBackend(Backend):
     @functools.cached_property
     def fault_counters(self) -> tuple[str, ...]:
         """The :meth:`stats` counters that mean a bus fault (the daemon reports their
-        increase every second): :data:`FAULT_COUNTERS`, less ``unknown_id`` and
-        ``unmapped`` on a shared bus (``shared_bus``), where such frames are other ECUs'
-        normal traffic. Made once (the options do not change): every undecodable frame
-        asks for it."""
+        increase): :data:`FAULT_COUNTERS`, less ``unknown_id`` and ``unmapped`` on a shared
+        bus, where such frames are other ECUs' normal traffic. Cached: every undecodable
+        frame asks."""
         if not self.options.shared_bus:
             return FAULT_COUNTERS
         return tuple(name for name in FAULT_COUNTERS if name not in _SHARED_BUS_TRAFFIC)

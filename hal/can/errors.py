@@ -1,10 +1,6 @@
-"""Errors of the CAN bridge (:mod:`hal.can`), all under :class:`hal.errors.HalError`.
-
-Frame-level problems (wrong length, unknown ID, sequence gap, malformed serial line) are
-*not* raised out of the backend: they are counted in :meth:`hal.can.backend.CanBackend.stats`
-and logged, and turn the affected samples invalid with a reason. These classes name them
-where a caller does want an exception (the decoder's strict API, the tools).
-"""
+"""Errors of the CAN bridge (:mod:`hal.can`). Frame-level problems are never raised out of
+the backend (they are counted in ``CanBackend.stats`` and turn samples invalid); these
+classes name them where a caller wants an exception (the decoder)."""
 
 from __future__ import annotations
 

@@ -4,19 +4,14 @@ The host side (python-can's real ``slcan`` interface, through pyserial) opens th
 slave end, as it would ``/dev/ttyACM0``; this adapter sits on the master end and speaks
 the Lawicel protocol:
 
-- commands (``\\r``-terminated): ``O`` open, ``L`` open listen-only, ``C`` close,
-  ``S0``-``S8`` bitrate, ``sxxyy`` BTR, ``V`` version, ``v`` firmware, ``N`` serial
-  number, ``F`` status flags, ``Z0/Z1`` timestamps, ``M``/``m`` filters, and ``t``/``T``/
-  ``r``/``R`` transmit; each answered with ``\\r`` (ok, ``z``/``Z`` for a transmit) or
-  ``\\a`` (error: unknown command, open while open, bitrate while open, ...).
-- frames received from "the bus" (:meth:`SlcanAdapter.write_frame`, fed by the MCU
-  emulator) go to the host as ``t<id:3><dlc><data>\\r`` (``T<id:8>...`` extended,
-  ``r``/``R`` remote), only while the channel is open.
-- fault injection for the host's parser: :meth:`write_raw` (garbage bytes),
-  :meth:`write_truncated` (fewer data digits than the DLC says), :meth:`write_oversized`
-  (more than the DLC says, or a DLC digit above 8), :meth:`unplug` / :meth:`replug` (the
-  device disappears and comes back under the same name: ``link_path`` is a symlink to the
-  current pty, like a udev rule).
+- commands (``\\r``-terminated, see :meth:`SlcanAdapter._reply`) are answered with
+  ``\\r`` (``z``/``Z`` for a transmit) or ``\\a`` (unknown, open while open, bitrate
+  while open, ...);
+- frames from "the bus" (:meth:`SlcanAdapter.write_frame`, fed by the MCU emulator) go to
+  the host as ``t<id:3><dlc><data>\\r`` (``T`` extended, ``r``/``R`` remote) while open;
+- faults for the host's parser: :meth:`write_raw`, :meth:`write_truncated`,
+  :meth:`write_oversized`, and :meth:`unplug` / :meth:`replug` (``link_path`` is a
+  symlink to the current pty, like a udev rule).
 """
 
 from __future__ import annotations
@@ -80,9 +75,6 @@ class SlcanAdapter:
         return str(self.link_path) if self.link_path is not None else self._slave_name
 
     def start(self) -> None:
-        self._plug()
-
-    def _plug(self) -> None:
         master, slave = os.openpty()
         tty.setraw(slave)
         os.set_blocking(master, False)
@@ -98,7 +90,8 @@ class SlcanAdapter:
         self._thread = threading.Thread(target=self._serve, name="slcan-adapter", daemon=True)
         self._thread.start()
 
-    def _unplug(self) -> None:
+    def unplug(self) -> None:
+        """The USB device goes away: the host's reads fail, its port path vanishes."""
         self._running.clear()
         if self._wake_w is not None:
             with contextlib.suppress(OSError):
@@ -117,18 +110,14 @@ class SlcanAdapter:
             with contextlib.suppress(FileNotFoundError):
                 self.link_path.unlink()
 
-    def unplug(self) -> None:
-        """The USB device goes away: the host's reads fail, its port path vanishes."""
-        self._unplug()
-
     def replug(self) -> None:
         """The device comes back (a new pty under the same ``link_path``)."""
         if self._master is not None:
-            self._unplug()
-        self._plug()
+            self.unplug()
+        self.start()
 
     def stop(self) -> None:
-        self._unplug()
+        self.unplug()
 
     def __enter__(self) -> SlcanAdapter:
         self.start()

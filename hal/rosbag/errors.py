@@ -1,13 +1,7 @@
-"""Errors of the rosbag backend (:mod:`hal.rosbag`), all under :class:`hal.errors.HalError`.
-
-Both are :class:`hal.errors.ConfigError`: a bag the config names that is missing or
-unreadable, a topic it does not hold, a field path its message type does not have, or a
-field that does not fit the channel's role are mistakes in the config (or its data), which
-the daemon refuses with one line before it ticks. Problems with single messages while
-replaying (an undecodable message, a NaN, a joint missing from one JointState) are never
-raised: they turn the affected samples invalid with a reason and are counted in
-:meth:`hal.rosbag.backend.RosbagBackend.stats`.
-"""
+"""Errors of the rosbag backend: both are :class:`hal.errors.ConfigError`, since a missing
+bag, topic or field is a mistake in the config, refused in one line before the first tick.
+Bad single messages are never raised: they invalidate samples and are counted in
+``RosbagBackend.stats``."""
 
 from __future__ import annotations
 
