@@ -1,17 +1,12 @@
 """Frame checks and raw-integer decoding (cantools, ``scaling=False``).
 
-:class:`FrameDecoder` decodes only the messages the configuration uses. Before decoding
-it checks what python-can does not (its slcan parser takes the DLC digit on trust and
-hands over however many data bytes the line held):
-
-- remote and error frames are not data (the backend counts error frames itself),
-- the ID must be in the DBC with the right standard/extended format ('unknown_id'),
-  and one of the configured messages ('unmapped': a known frame nobody asked for),
-- ``len(data)`` and the DLC must both equal the DBC message length ('wrong_dlc'),
-- the bit fields must decode ('decode_error').
-
-Each failure raises a :class:`hal.can.errors.FrameError` subclass whose ``condition`` is
-the name the backend counts it under.
+:class:`FrameDecoder` decodes only the configured messages, after checking what python-can
+does not (its slcan parser takes the DLC digit on trust and hands over however many data
+bytes the line held): no remote frame ('remote_frame'), an ID of the DBC in the right
+standard/extended format ('unknown_id') that a channel uses ('unmapped'), ``len(data)``
+and the DLC both equal to the DBC length ('wrong_dlc'), decodable bit fields
+('decode_error'). Each failure raises a :class:`hal.can.errors.FrameError` whose
+``condition`` is the name the backend counts it under.
 """
 
 from __future__ import annotations

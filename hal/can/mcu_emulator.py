@@ -1,15 +1,10 @@
 """The robot's sensor microcontroller, emulated: ``posd_mcu.dbc`` frames from the simulator.
 
 Every 10 ms cycle the MCU latches both rear-wheel counters and samples the three ADC
-channels (the simulator's :class:`hal.virtual.simulator.VirtualRobot` gives exactly
-those raw values), then sends ``MCU_ENCODERS`` and ``MCU_IMU`` with the cycle number
-(``SEQ``, 8 bits) and its own microsecond clock (``TIMESTAMP_US``, 24 bits), and every
-tenth cycle ``MCU_STATUS`` (heartbeat). Frames are encoded with cantools from the DBC.
-
-Fault injection (:class:`McuFaults`, all seeded): random frame loss, bursts of garbage
-frames (random IDs, DLCs and data), silent periods, frames of the wrong length, frames
-with IDs the DBC does not know, and error frames. Used in-process by the tests and from a
-shell::
+channels (the raw values :class:`hal.virtual.simulator.VirtualRobot` gives), then sends
+``MCU_ENCODERS`` and ``MCU_IMU`` with the cycle number (``SEQ``, 8 bits) and its own
+microsecond clock (``TIMESTAMP_US``, 24 bits), and every tenth cycle ``MCU_STATUS``
+(heartbeat). Seeded fault injection: :class:`McuFaults`. In-process or from a shell::
 
     python -m hal.can.mcu_emulator --interface virtual --channel posd-mcu --duration 10
     python -m hal.can.mcu_emulator --slcan-pty /tmp/ttyPOSD --loss 0.1   # an slcan adapter

@@ -43,11 +43,8 @@ class ReplayStats:
 
 class LogReplayer:
     """Replays ``path`` onto ``buses`` (recorded channel name -> bus; a single bus takes
-    every channel listed in ``channels``, or all).
-
-    speed: 1.0 replays at the recorded timing, 10.0 ten times faster, None (or 0) as fast
-    as possible. start_s / duration_s: a window of the log, seconds from its first frame.
-    """
+    every channel in ``channels``, or all) at ``speed`` times the recorded timing (None or
+    0: as fast as possible), over a window ``start_s`` / ``duration_s`` of the log."""
 
     def __init__(
         self,

@@ -408,16 +408,9 @@ def _build_robot(args: argparse.Namespace, regmap: UppRegisterMap) -> Any:
 
     scenario = find_scenario(args.scenario, args.scenarios_file, "--scenario")
     params = SimulatorParams.ideal() if args.ideal else SimulatorParams()
-    if params.encoder.counter_bits != regmap.counter_bits:
-        params = params.model_copy(
-            update={
-                "encoder": params.encoder.model_copy(update={"counter_bits": regmap.counter_bits})
-            }
-        )
-    if params.adc.bits != regmap.adc_bits:
-        params = params.model_copy(
-            update={"adc": params.adc.model_copy(update={"bits": regmap.adc_bits})}
-        )
+    encoder = params.encoder.model_copy(update={"counter_bits": regmap.counter_bits})
+    adc = params.adc.model_copy(update={"bits": regmap.adc_bits})
+    params = params.model_copy(update={"encoder": encoder, "adc": adc})
     return VirtualRobot(params, scenario, seed=args.seed)
 
 
@@ -496,9 +489,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             robot,
             stepped=args.mode == "stepped",
             conversion_ns=round(args.conversion_us * 1e3),
-            sample_period_ns=robot.params.timing.sample_period_ns
-            if hasattr(robot, "params")
-            else 10_000_000,
+            sample_period_ns=robot.params.timing.sample_period_ns,
             faults=faults,
             card_id=args.card_id,
         )
