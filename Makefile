@@ -15,7 +15,7 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 $(TEST_STAMP): pyproject.toml $(STAMP)
-	$(BIN)/python -m pip install --quiet -e '.[dev,bench,plot,test]'
+	$(BIN)/python -m pip install --quiet -e '.[dev,bench,plot,test,fleet]'
 	touch $(TEST_STAMP)
 
 run: $(STAMP)

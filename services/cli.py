@@ -3,7 +3,7 @@
     posd run [--config FILE] [--duration SECONDS] [--out DIR] [--json PATH] [--offline]
     posd check-config FILE
 
-More subcommands (inspect, replay, export, plot) register in :data:`SUBCOMMANDS`: a name
+More subcommands (inspect, replay, export, plot, fleet) register in :data:`SUBCOMMANDS`: a name
 mapped to ``(add_parser(subparsers), run(args) -> exit status)``; raise
 :class:`UsageError` (or ``services.config.ConfigFileError``) for a user mistake.
 User mistakes (a bad config, an unreadable file) print a one-line-per-problem error and
@@ -146,6 +146,10 @@ SUBCOMMANDS["check-config"] = (_add_check, _cmd_check)
 from services.audit.commands import register as _register_audit  # noqa: E402
 
 _register_audit(SUBCOMMANDS)  # inspect, replay, export, plot (services/audit/)
+
+from services.fleet.commands import register as _register_fleet  # noqa: E402
+
+_register_fleet(SUBCOMMANDS)  # fleet scan, fleet report (services/fleet/)
 
 
 def build_parser() -> argparse.ArgumentParser:

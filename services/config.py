@@ -27,6 +27,7 @@ import copy
 import math
 import os
 import re
+import socket
 import tomllib
 from collections.abc import Mapping
 from importlib import resources
@@ -310,12 +311,26 @@ class DaqConfig(BaseModel):
         return round(1e9 / self.rate_hz)
 
 
+def _default_robot_id() -> str:
+    """The host name, as a valid ``mcap.robot_id`` (other characters become ``-``)."""
+    name = re.sub(r"[^A-Za-z0-9_.:\-]", "-", socket.gethostname())[:128]
+    return name.lstrip("_.:-") or "robot"
+
+
 class McapConfig(BaseModel):
     """``[mcap]``: the log files."""
 
     model_config = _STRICT
 
     out_dir: str = Field(default="logs", description="directory of the MCAP files")
+    robot_id: str = Field(
+        default_factory=_default_robot_id,
+        min_length=1,
+        max_length=128,
+        pattern=r"^[A-Za-z0-9][A-Za-z0-9_.:\-]*$",
+        description="the robot's name in the fleet (recorded in every file's metadata, "
+        "the config's; posd fleet groups by it); default the host name",
+    )
     prefix: str = Field(default="posd", pattern=r"^[A-Za-z0-9][A-Za-z0-9_.\-]*$")
     rotate_mb: float | None = Field(
         default=256.0,
