@@ -4,8 +4,8 @@ baselines -> MCAP records.
 :class:`Pipeline` is synchronous and clock-free, so the realtime daemon
 (:mod:`services.daemon`) and the offline mode (:func:`run_offline`: a backend driven from
 recorded or generated timestamps as fast as it can go) run exactly the same code.
-:func:`snapshots_from_mcap` rebuilds the HAL snapshots of a recorded log from its
-``/raw/*`` topics, so a log can be pushed through the pipeline again.
+:func:`services.audit.replay.recorded_snapshots` rebuilds the HAL snapshots of a recorded
+log from its ``/raw/*`` topics, so a log can be pushed through the pipeline again.
 
 Records are ``(topic, log_time_ns, message dict)``; ``log_time`` is the acquisition time
 mapped to wall time (:class:`hal.clock.WallClock`), message ``t_ns`` fields stay monotonic.
@@ -834,63 +834,3 @@ def backend_ticks(
             return
         yield tick, backend.read_all(tick.deadline_ns)
 
-
-def snapshots_from_mcap(path: str) -> Iterator[tuple[Tick, Snapshot]]:
-    """Rebuild ``(Tick, Snapshot)`` per recorded tick from a log's ``/raw/counter/*`` and
-    ``/raw/adc|code/*`` topics (tolerates a file cut short by a crash)."""
-    import json
-    import struct
-
-    from mcap.exceptions import McapError
-    from mcap.records import Channel, Message
-    from mcap.stream_reader import StreamReader
-
-    channels: dict[int, str] = {}
-    current: int | None = None
-    samples: dict[Role, Sample] = {}
-    t_tick = 0
-
-    def emit() -> tuple[Tick, Snapshot]:
-        assert current is not None
-        tick = Tick(current, t_tick, t_tick, 0, 0, (), False)
-        faults = tuple(s for s in samples.values() if not s.valid)
-        return tick, Snapshot(t_tick, dict(samples), None, 0, faults)
-
-    with open(path, "rb") as fh:
-        reader = StreamReader(fh, record_size_limit=None)
-        try:
-            for record in reader.records:
-                if isinstance(record, Channel):
-                    channels[record.id] = record.topic
-                    continue
-                if not isinstance(record, Message):
-                    continue
-                topic = channels.get(record.channel_id, "")
-                if not is_raw_sample_topic(topic):
-                    continue
-                msg = json.loads(record.data)
-                tick_index = msg["tick"]
-                if current is not None and tick_index != current:
-                    yield emit()
-                    samples = {}
-                current = tick_index
-                role = Role(msg["role"])
-                is_counter = topic.startswith("/raw/counter/")
-                value = msg["travel_m"] if is_counter else msg["value"]
-                t_tick = msg["t_ns"] + (0 if is_counter else msg.get("age_ns", 0))
-                samples[role] = Sample(
-                    channel=msg["channel"],
-                    role=role,
-                    kind=ChannelKind.COUNTER if is_counter else ChannelKind.CODE,
-                    raw=msg["raw"],
-                    value=math.nan if value is None else float(value),
-                    t_ns=msg["t_ns"],
-                    valid=msg["valid"],
-                    reason=Reason(msg["reason"]),
-                    count=msg.get("count") if is_counter else None,
-                    detail=msg.get("detail", ""),
-                )
-        except (McapError, EOFError, ValueError, struct.error):
-            pass  # truncated file (kill -9): what was read is returned
-    if current is not None and samples:
-        yield emit()

@@ -38,7 +38,6 @@ from daq import messages as m
 from daq.mcap_writer import BackgroundLogWriter, McapLogWriter, make_log_dir
 from daq.pipeline import (
     NAV_FRAME,
-    ChannelInfo,
     Pipeline,
     TickTiming,
     encoder_for_topic,
@@ -53,11 +52,11 @@ from hal.errors import BackendClosedError, DeviceLostError, HalError
 from hal.errors import ConfigError as HalConfigError
 from hal.registry import create_backend
 from hal.types import ChannelKind, Role, Snapshot
+from services.assembly import build_pipeline, channel_infos, start_pose, vehicle_geometry
 from services.config import (
     ConfigFileError,
     PosdConfig,
     effective_document,
-    nominal_geometry,
     to_toml,
 )
 from services.emulators import Companion
@@ -249,26 +248,13 @@ class Daemon:
     # -- setup -------------------------------------------------------------------------
 
     def _geometry(self, backend: Backend) -> VehicleGeometry:
-        vehicle = self.config.vehicle
-        if vehicle is not None:
-            return vehicle.geometry()
-        geometry = nominal_geometry(backend)
+        geometry = vehicle_geometry((self.config,), backend)
         if geometry is not None:
             return geometry
         raise ConfigFileError(
             f"vehicle: missing [vehicle] table (wheelbase_m, track_m): backend "
             f"{self.config.hal.backend!r} has no nominal geometry"
         )
-
-    def _channels(self) -> list[ChannelInfo]:
-        return [
-            ChannelInfo(
-                c.name,
-                c.role,
-                ChannelKind.COUNTER if c.kind == "counter" else ChannelKind.CODE,
-            )
-            for c in self.config.hal.channels
-        ]
 
     def _metadata(self, backend: Backend, wall: WallClock) -> dict[str, dict[str, str]]:
         doc = effective_document(self.config)
@@ -355,7 +341,7 @@ class Daemon:
         )
         code_label = getattr(backend, "code_label", "adc")
         has_can = callable(getattr(backend, "drain_frames", None))
-        for info in self._channels():
+        for info in channel_infos(cfg.hal):
             topic = raw_topic(info, code_label)
             writer.add_channel(topic, encoder_for_topic(topic))  # type: ignore[arg-type]
             sensor = f"/sensor/{info.role.value}"
@@ -678,27 +664,18 @@ class Daemon:
 
     def _make_pipeline(self, snapshot: Snapshot) -> Pipeline:
         cfg = self.config
-        start = Pose2D(snapshot.t_ns, cfg.start.x_m, cfg.start.y_m, cfg.start.theta_rad)
+        start = start_pose(cfg, snapshot.t_ns, snapshot.truth)
         if cfg.start.from_truth and self._file_start is not None:
             start = self._file_start
-        elif cfg.start.from_truth and snapshot.truth is not None:
-            truth = snapshot.truth
-            start = Pose2D(snapshot.t_ns, truth.x_m, truth.y_m, truth.theta_rad)
         self._start_used = start
-        pf = cfg.prefilter
-        return Pipeline(
-            channels=self._channels(),
-            code_label=self._code_label,
-            geometry=self._geometry_value,
+        return build_pipeline(
+            cfg,
             start=start,
-            fusion_doc=cfg.fusion,
-            prefilter=pf.settings(),
             wall=self._wall,
-            period_ns=self.period_ns,
-            stale_after_ns=cfg.daq.stale_after_ns,
+            geometry=self._geometry_value,
+            code_label=self._code_label,
             has_truth=snapshot.truth is not None or self.truth_track is not None,
             has_can=self._has_can,
-            baselines=cfg.daq.baselines,
             on_diagnostic=self._echo_diagnostic,
         )
 

@@ -1,43 +1,37 @@
 """The audit tools' parts, in process, on a log the daemon writes here (offline mode):
 the chunk scan against mcap's own reader, on whole and truncated files; the raw-topic
-reconstruction against :func:`daq.pipeline.snapshots_from_mcap`; the exact start heading;
-the CSV flattening."""
+reader; the replay's comparison and its counter resets; the exact start heading; the CSV
+flattening."""
 
 from __future__ import annotations
 
 import csv
-import dataclasses
 import json
 import math
-import multiprocessing
 import shutil
 from pathlib import Path
-from typing import Any
 
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from daq import messages as m
-from daq.pipeline import snapshots_from_mcap
-from daq.sampler import Tick
-from hal.types import ChannelKind, Reason, Role, Sample, Snapshot
+from hal.types import ChannelKind, Reason, Role, Sample
 from services.audit.errors import AuditError, NotMcapError
 from services.audit.export import EXTRA_COLUMN, _CsvTopic
 from services.audit.inspect import inspect_log, sigma_key
 from services.audit.mcap_read import McapLog, ReadReport, decode
 from services.audit.replay import (
-    ReplayResult,
     _tick_of,
+    raw_ticks,
     recorded_snapshots,
     replay_log,
-    replay_ticks,
+    tick_and_snapshot,
     yaw_from_planar_quaternion,
 )
 from services.config import load_config
 from services.daemon import Daemon
 from services.sd_notify import Notifier
-from tests.daemon_helpers import softer_gyro_config
 from tests.mcap_helpers import read_tolerant
 
 
@@ -121,30 +115,21 @@ def test_not_mcap_and_missing(tmp_path: Path) -> None:
         McapLog.open(tmp_path)
 
 
-def test_raw_reconstruction_matches_the_pipelines_own(daemon_log: Path) -> None:
-    ours = [(tick, snap) for tick, snap, _other in recorded_snapshots(McapLog.open(daemon_log))]
-    theirs = list(snapshots_from_mcap(str(daemon_log)))
-    assert len(ours) == len(theirs) == 600
-
-    def same(a: float, b: float) -> bool:
-        return a == b or (math.isnan(a) and math.isnan(b))
-
-    for (t1, s1), (t2, s2) in zip(ours, theirs, strict=True):
-        assert t1 == t2
-        assert s1.t_ns == s2.t_ns and s1.faults == s2.faults
-        assert s1.samples.keys() == s2.samples.keys()
-        for role, a in s1.samples.items():
-            b = s2.samples[role]
-            assert same(a.value, b.value)
-            assert (a.channel, a.raw, a.t_ns, a.valid, a.reason, a.count, a.detail) == (
-                b.channel,
-                b.raw,
-                b.t_ns,
-                b.valid,
-                b.reason,
-                b.count,
-                b.detail,
-            )
+def test_raw_ticks_rebuild_the_recorded_samples(daemon_log: Path) -> None:
+    ticks = list(recorded_snapshots(daemon_log))
+    assert len(ticks) == 600 and [t.index for t, _s in ticks] == list(range(600))
+    raw = read_tolerant(daemon_log)
+    yaw = raw.decoded("/raw/adc/gyro_z")
+    assert len(yaw) == 600
+    for (tick, snap), msg in zip(ticks, yaw, strict=True):
+        sample = snap.samples[Role.YAW_RATE]
+        assert (sample.raw, sample.value, sample.t_ns, sample.valid) == (
+            msg["raw"],
+            msg["value"],
+            msg["t_ns"],
+            msg["valid"],
+        )
+        assert tick.deadline_ns == snap.t_ns == msg["t_ns"] + msg["age_ns"]
 
 
 @settings(max_examples=300, deadline=None)
@@ -210,10 +195,7 @@ def test_bench_replay_figures(daemon_log: Path) -> None:
     assert r["replay_speedup"] == pytest.approx(r["log_seconds"] / r["replay_median_s"])
     assert r["meets_target"] is (r["replay_speedup"] >= r["target_speedup"])
     assert r["read_speedup"] > r["replay_speedup"] > 0
-    # each process's CPU: the main one always works; the reader only where it runs
-    assert r["replay_main_cpu_us_per_tick"] > 0
-    if r["reader_process"]:
-        assert r["replay_reader_cpu_us_per_tick"] > 0
+    assert r["replay_cpu_us_per_tick"] > 0 and r["replay_out_speedup"] > 0
 
 
 def test_a_rotated_continuation_file_is_named_as_such(tmp_path: Path) -> None:
@@ -251,39 +233,7 @@ def daemon_log_other_run(tmp_path: Path) -> Path:
     return path
 
 
-# -- the fast reading paths against the plain ones ----------------------------------------
-
-
-def _ticks_as_data(items: list) -> list:  # type: ignore[type-arg]
-    return [
-        (
-            tick,
-            snap.t_ns,
-            snap.truth,
-            snap.read_ns,
-            [repr(s) for s in snap.faults],
-            [(role, repr(s)) for role, s in snap.samples.items()],
-            other,
-        )
-        for tick, snap, other in items
-    ]
-
-
-def test_reading_in_a_second_process_gives_the_same_ticks(daemon_log: Path) -> None:
-    extra = ("/estimate/state", "/truth/pose", "/diagnostics")
-    inline_log, child_log = McapLog.open(daemon_log), McapLog.open(daemon_log)
-    seen: list[tuple[int, int]] = []
-    inline = list(recorded_snapshots(inline_log, extra))
-    via_child = list(
-        replay_ticks([child_log], extra, process=True, progress=lambda d, t: seen.append((d, t)))
-    )
-    assert len(inline) == 600 and _ticks_as_data(via_child) == _ticks_as_data(inline)
-    assert type(via_child[0][1].samples[Role.YAW_RATE]) is Sample
-    assert child_log.report == inline_log.report and child_log.report is not None
-    assert child_log.report.complete
-    assert seen and seen[-1] == (child_log.report.bytes_recovered, daemon_log.stat().st_size)
-    assert [d for d, _t in seen] == sorted(d for d, _t in seen)
-    assert not multiprocessing.active_children()
+# -- the raw-topic reader ------------------------------------------------------------------
 
 
 def _raw_log(path: Path, payloads: list[bytes]) -> Path:
@@ -318,48 +268,30 @@ def _code(tick: int, **over: object) -> bytes:
 
 
 @pytest.mark.parametrize(
-    ("bad", "error"),
+    ("bad", "why"),
     [
-        (b'{"tick": 2, "role": ', json.JSONDecodeError),
-        (_code(2, role="nose"), ValueError),
-        (_code(2, reason="tired"), ValueError),
-        (b"[1, 2]", TypeError),
+        (b'{"tick": 2, "role": ', "not JSON"),
+        (b"[1, 2]", "TypeError"),
+        (b'{"tick": 2}', "no field 't_ns'"),
     ],
 )
-def test_a_bad_payload_fails_the_same_way_in_the_reader_process(
-    tmp_path: Path, bad: bytes, error: type[Exception]
+def test_a_bad_raw_payload_is_one_line_naming_the_file(
+    tmp_path: Path, bad: bytes, why: str
 ) -> None:
-    path = _raw_log(tmp_path / "bad.mcap", [_code(0), _code(1, valid=False, reason="stale"), bad])
-    results = []
-    for process in (False, True):
-        got: list = []  # type: ignore[type-arg]
-        with pytest.raises(error) as info:
-            for item in replay_ticks([McapLog.open(path)], process=process):
-                got.append(item)
-        results.append((_ticks_as_data(got), type(info.value), str(info.value)))
-    assert results[0] == results[1]
-    assert len(results[0][0]) >= 1  # the ticks before the bad payload came out first
-    assert not multiprocessing.active_children()
+    path = _raw_log(tmp_path / "bad.mcap", [_code(0), _code(1), bad])
+    got = []
+    with pytest.raises(AuditError) as info:
+        for tick in raw_ticks(McapLog.open(path)):
+            got.append(tick)
+    text = str(info.value)
+    assert len(text.splitlines()) == 1 and str(path) in text and why in text, text
+    assert "/raw/adc/gyro_z" in text and [t.index for t in got] == [0]
 
 
-def test_the_reader_process_stops_when_the_replay_does(daemon_log: Path) -> None:
-    from services.audit.replay import _ProcessTicks
-
-    for stop_after in (1, 10_000):
-        source = _ProcessTicks([McapLog.open(daemon_log)], (), None, "/estimate/state")
-        for k, _item in enumerate(source.ticks()):
-            if k + 1 == stop_after:
-                break
-        source.close()
-        # it ended by itself when this end closed (not killed at the join's timeout)
-        assert source._child.exitcode == 0
-    assert not multiprocessing.active_children()
-
-
-def test_no_samples_is_reported_from_the_reader_process(tmp_path: Path) -> None:
+def test_a_raw_log_without_samples_says_so(tmp_path: Path) -> None:
     path = _raw_log(tmp_path / "empty.mcap", [])
     with pytest.raises(AuditError, match="hold no samples"):
-        list(replay_ticks([McapLog.open(path)], process=True))
+        list(raw_ticks(McapLog.open(path)))
 
 
 def test_faults_and_kinds_of_rebuilt_samples(tmp_path: Path) -> None:
@@ -367,7 +299,7 @@ def test_faults_and_kinds_of_rebuilt_samples(tmp_path: Path) -> None:
         tmp_path / "f.mcap",
         [_code(0), _code(1, valid=False, reason="stale", value=None, detail="old"), _code(2)],
     )
-    (_, s0, _), (t1, s1, _), (_, s2, _) = recorded_snapshots(McapLog.open(path))
+    (_, s0), (t1, s1), (_, s2) = map(tick_and_snapshot, raw_ticks(McapLog.open(path)))
     assert s0.faults == () and s2.faults == ()
     (fault,) = s1.faults
     assert fault is s1.samples[Role.YAW_RATE] and fault.reason is Reason.STALE
@@ -417,19 +349,6 @@ def test_decode_is_json_loads(payload: bytes) -> None:
     assert outcome(decode) == outcome(json.loads)
 
 
-def test_slot_builders_build_what_the_constructors_build() -> None:
-    from services.audit.replay import _new_sample, _new_snapshot, _new_tick
-
-    args = ("enc_rl", Role.LEFT_WHEEL, ChannelKind.COUNTER, 7, 0.5, 9, True, Reason.OK, 7, "")
-    a, b = _new_sample(*args), Sample(*args)
-    assert type(a) is Sample and a == b and hash(a) == hash(b) and repr(a) == repr(b)
-    assert _new_tick(1, 2, 3, 4, 5, (6,), True) == Tick(1, 2, 3, 4, 5, (6,), True)
-    snap = _new_snapshot(5, {Role.LEFT_WHEEL: a}, None, 0, ())
-    assert snap == Snapshot(5, {Role.LEFT_WHEEL: a}, None, 0, ())
-    with pytest.raises(dataclasses.FrozenInstanceError):
-        a.value = 1.0  # type: ignore[misc]
-
-
 def test_a_record_running_past_its_chunk_is_reported(tmp_path: Path) -> None:
     import struct
 
@@ -455,46 +374,6 @@ def test_a_record_running_past_its_chunk_is_reported(tmp_path: Path) -> None:
     out = log._scan_chunk(good + b"\x05\x00", {1: "/a", 2: "/b"}, lambda ch: None, report3)
     assert out == [("/a", 11, 12, b"{}"), ("/b", 11, 12, b"[]")]
     assert report3.messages == 2 and report3.error == ""
-
-
-def _without_timing(res: ReplayResult) -> dict:  # type: ignore[type-arg]
-    doc = res.to_dict()
-    for key in ("wall_seconds", "speedup", "out"):
-        doc.pop(key)
-    return doc
-
-
-@pytest.mark.parametrize("normal_forms", [True, False])
-def test_the_split_replay_compares_as_one_process_does(
-    daemon_log: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, normal_forms: bool
-) -> None:
-    """Without an output file the reader process runs the sensor stage and this one the
-    estimate stage; the states go to the child as their normal forms or (pinned off) as
-    messages. The comparison is the one made in a single process, identical or not."""
-    from services.audit import replay as replay_module
-
-    other = softer_gyro_config(tmp_path / "softer.toml")
-    split: list[bool] = []
-    frames = replay_module._ProcessTicks.frames
-
-    def noting_frames(self: Any) -> Any:
-        split.append(self.runs_sensor_stage)
-        return frames(self)
-
-    monkeypatch.setattr(replay_module._ProcessTicks, "send_normal_forms", normal_forms)
-    monkeypatch.setattr(replay_module._ProcessTicks, "frames", noting_frames)
-    # another config writes a file by default (and then nothing is split): not here, so
-    # that the split also compares states that differ
-    monkeypatch.setattr(replay_module, "default_out", lambda _path: None)
-    for config in (None, str(other)):
-        inline = replay_log(daemon_log, config_path=config, reader_process=False)
-        child = replay_log(daemon_log, config_path=config, reader_process=True)
-        assert _without_timing(inline) == _without_timing(child)
-        assert child.identical is (config is None) and child.ticks == 600
-        if config is not None:
-            assert child.deviation.max_position_m > 0
-    assert split == [True, True]
-    assert not multiprocessing.active_children()
 
 
 def _with_diagnostic(src: Path, dst: Path, after_tick: int, text: str) -> Path:
@@ -544,131 +423,54 @@ def _with_diagnostic(src: Path, dst: Path, after_tick: int, text: str) -> Path:
     return dst
 
 
-def test_the_split_replay_resets_the_counters_where_the_daemon_did(
+def test_the_replay_resets_the_counters_where_the_daemon_did(
     daemon_log: Path, tmp_path: Path
 ) -> None:
     """A recorded "backend reopened" makes the replay forget the counters' last travel
-    at that tick, in the reader process's sensor stage as in one process; a diagnostic
-    that says something else changes nothing."""
+    at that tick, with and without an output file; a diagnostic that says something
+    else changes nothing."""
     reopened = _with_diagnostic(daemon_log, tmp_path / "re.mcap", 300, "backend 'x' reopened")
     other = _with_diagnostic(daemon_log, tmp_path / "other.mcap", 300, "backend 'x' failed")
-    inline, child = (replay_log(reopened, reader_process=p) for p in (False, True))
-    assert _without_timing(inline) == _without_timing(child)
-    # the daemon did not reset them: the travel after the reset differs from the record
-    assert not child.identical and child.deviation.max_position_m > 0
-    assert child.deviation.max_position_tick is not None
-    assert child.deviation.max_position_tick >= 300
-    assert replay_log(other, reader_process=True).identical
-    assert not multiprocessing.active_children()
+    for out in (None, tmp_path / "re-replayed.mcap"):
+        res = replay_log(reopened, out=out)
+        # the daemon did not reset them: the travel after the reset differs from the record
+        assert not res.identical and res.deviation.max_position_m > 0
+        assert res.deviation.max_position_tick is not None
+        assert res.deviation.max_position_tick >= 300
+    assert replay_log(other).identical
+    assert replay_log(other, out=tmp_path / "other-replayed.mcap").identical
 
 
-def test_normal_forms_and_same_values_are_bit_for_bit() -> None:
-    import numpy as np
+def test_same_values_is_bit_for_bit() -> None:
+    from services.audit.replay import same_values
 
-    from services.audit.replay import _recorded_normal_form, normal_form, same_values
-
-    msg = {"t_ns": 5, "tick": 1, "x_m": 0.1, "c": {"a": 1e-06, "b": -0.0}, "p": [1.5, 2e300]}
-    text = json.dumps(msg, separators=(",", ":")).encode()
-    assert normal_form(msg) == _recorded_normal_form(text) is not None
-    assert normal_form({**msg, "x_m": 0.1 + 2**-56}) != normal_form(msg)
-    assert normal_form({**msg, "c": {"a": 1e-06, "b": 0.0}}) != normal_form(msg)
-    assert normal_form({**msg, "t_ns": 5.0}) != normal_form(msg)
-    # none where orjson would not write the value as it is
-    assert normal_form({"a": math.nan}) is None and normal_form({"a": math.inf}) is None
-    assert normal_form({"a": None}) is None and normal_form({"a": 2**70}) is None
-    assert normal_form({"a": np.float64(1.5)}) is None
-    assert _recorded_normal_form(b'{"a": NaN}') is None
-    assert _recorded_normal_form(b'{"a": 1') is None
     assert same_values({"a": [0.0, 1]}, {"a": [0.0, 1]})
     assert same_values({"a": 1, "b": 2.0}, {"b": 2.0, "a": 1})  # key order aside
     assert not same_values({"a": -0.0}, {"a": 0.0})
     assert not same_values({"a": 1}, {"a": 1.0})
     assert not same_values({"a": True}, {"a": 1})
+    assert not same_values({"x": 0.1}, {"x": 0.1 + 2**-56})
     assert same_values([math.nan], [math.nan]) and not same_values([math.nan], [1.0])
     assert not same_values([1.0], [1.0, 2.0]) and not same_values({"a": 1}, {"b": 1})
 
 
-def test_the_state_comparison_falls_back_to_the_values() -> None:
+def test_the_state_comparison_falls_back_to_the_values(daemon_log: Path) -> None:
     from services.audit.replay import _StateComparison
 
     state = {"t_ns": 1, "tick": 7, "x_m": 1.0, "y_m": 2.0, "theta_rad": 0.5, "z": -0.0}
     reordered = b'{"tick":7,"t_ns":1,"x_m":1.0,"y_m":2.0,"theta_rad":0.5,"z":-0.0}'
     cases = [
-        (json.dumps(state).encode(), True),  # spaces: another normal form, same values
+        (m.encode(state), True),  # the same bytes
+        (json.dumps(state).encode(), True),  # spaces: other bytes, the same values
         (reordered, True),  # another key order: the same values
         (reordered.replace(b"-0.0", b"0.0"), False),  # the sign of a zero differs
         (reordered.replace(b"1.0", b"1"), False),  # an int for a float
-        (reordered.replace(b"2.0", b"NaN"), False),  # not read by orjson: decoded
+        (reordered.replace(b"2.0", b"2.5"), False),  # another value
     ]
     for recorded, identical in cases:
-        comparison = _StateComparison()
-        comparison.tick([recorded], [dict(state)])
-        dev = comparison.result().deviation
+        comparison = _StateComparison(McapLog(daemon_log))
+        comparison.recorded(recorded)
+        comparison.replayed(7, dict(state))
+        dev = comparison.result()
         assert dev.ticks_compared == 1
         assert dev.bit_identical == int(identical), recorded
-
-
-def test_replay_reads_and_compares_alike_in_both_ways(daemon_log: Path, tmp_path: Path) -> None:
-    other = softer_gyro_config(tmp_path / "softer.toml")
-    cut = tmp_path / "cut.mcap"
-    data = daemon_log.read_bytes()
-    cut.write_bytes(data[: int(len(data) * 0.6)])
-    for log, config in (
-        (daemon_log, None),
-        (daemon_log, str(other)),
-        (cut, None),
-        (cut, str(other)),
-    ):
-        outs = [tmp_path / f"{log.stem}-{config is None}-{p}.mcap" for p in (0, 1)]
-        inline, child = (
-            replay_log(log, config_path=config, out=out, reader_process=p)
-            for out, p in zip(outs, (False, True), strict=True)
-        )
-        assert _without_timing(inline) == _without_timing(child)
-        assert inline.ticks > 0 and inline.identical is (config is None)
-        if config is not None:
-            assert inline.deviation.max_position_m > 0 and inline.deviation.end_point_m
-        written = [
-            [
-                (t, msg.log_time, msg.data)
-                for t, msg in read_tolerant(out).messages
-                if t != "/daq/timing"
-            ]
-            for out in outs
-        ]  # /daq/timing holds the measured processing times
-        assert written[0] == written[1] and len(written[0]) > 10 * inline.ticks
-    assert not multiprocessing.active_children()
-
-
-def test_a_killed_reader_process_is_reported(daemon_log: Path) -> None:
-    import os
-    import signal
-
-    from services.audit.replay import _ProcessTicks
-
-    source = _ProcessTicks([McapLog.open(daemon_log)], (), None, "/estimate/state")
-    ticks = source.ticks()
-    next(ticks)
-    os.kill(source._child.pid, signal.SIGKILL)  # type: ignore[arg-type]
-    with pytest.raises(AuditError, match=r"reader process ended without a result \(exit code -9\)"):
-        for _item in ticks:  # the ticks already sent, then the end of the stream
-            source.compare([])
-        source.finish()  # (if the child had sent every tick before it was killed)
-    source.close()
-    assert not multiprocessing.active_children()
-
-
-def test_replay_reads_here_when_no_process_can_be_started(
-    daemon_log: Path, monkeypatch: pytest.MonkeyPatch
-) -> None:
-    import services.audit.replay as replay_module
-
-    def no_fork(*_args: object) -> None:
-        raise BlockingIOError(11, "Resource temporarily unavailable")
-
-    monkeypatch.setattr(replay_module, "_ProcessTicks", no_fork)
-    monkeypatch.setattr(replay_module, "reader_process_available", lambda: True)
-    res = replay_log(daemon_log)  # the default: falls back to reading here
-    assert res.identical and res.ticks == 600
-    with pytest.raises(BlockingIOError):
-        replay_log(daemon_log, reader_process=True)

@@ -13,20 +13,14 @@ from pathlib import Path
 import pytest
 
 from daq.mcap_writer import McapLogWriter
-from daq.pipeline import (
-    ChannelInfo,
-    Pipeline,
-    PrefilterSettings,
-    backend_ticks,
-    encoder_for_topic,
-    run_offline,
-    snapshots_from_mcap,
-)
+from daq.pipeline import Pipeline, backend_ticks, encoder_for_topic, run_offline
 from daq.sampler import LatenessHistogram, RealtimeTicker, ReplayTicker, uniform_times
 from fusion.types import Pose2D
 from hal.clock import WallClock
 from hal.registry import create_backend
-from hal.types import ChannelKind, Reason, Role
+from hal.types import Reason, Role
+from services.assembly import build_pipeline
+from services.audit.replay import recorded_snapshots
 from services.config import load_config
 from tests.mcap_helpers import read_tolerant, validate_all
 
@@ -82,15 +76,11 @@ def test_lateness_histogram_percentiles() -> None:
 
 
 def _virtual_pipeline(cfg, backend, first_truth) -> Pipeline:
-    return Pipeline(
-        channels=[ChannelInfo(c.name, c.role, ChannelKind(c.kind)) for c in cfg.hal.channels],
-        code_label="adc",
-        geometry=backend.params.nominal_geometry(),
+    return build_pipeline(
+        cfg,
         start=Pose2D(0, first_truth.x_m, first_truth.y_m, first_truth.theta_rad),
-        fusion_doc=cfg.fusion,
-        prefilter=PrefilterSettings(),
         wall=WallClock(0, 1_700_000_000_000_000_000),
-        period_ns=PERIOD,
+        geometry=backend.params.nominal_geometry(),
         has_truth=True,
     )
 
@@ -125,7 +115,7 @@ def test_offline_run_and_replay_from_the_log_are_bit_identical(tmp_path: Path) -
     # the same pipeline fed from the log's raw topics only
     replayed = _virtual_pipeline(cfg, backend, first_truth)
     states = []
-    for tick, snapshot in snapshots_from_mcap(str(writer.files[0])):
+    for tick, snapshot in recorded_snapshots(writer.files[0]):
         for topic, _t, msg in replayed.process(tick, snapshot):
             if topic == "/estimate/state":
                 states.append(msg)
@@ -163,34 +153,3 @@ def test_invalid_and_stale_samples_reach_fusion_as_invalid() -> None:
     assert any("yaw_rate (gyro_z) invalid: stale" in d for d in diagnostics)
     assert any("yaw_rate (gyro_z) recovered" in d for d in diagnostics)
     assert pipeline.stats.sensor_faults == 1
-
-
-def test_the_two_stages_of_a_tick_give_what_process_gives() -> None:
-    """Pipeline.sensor_frame on one pipeline and Pipeline.process_frame on another built
-    alike (as posd replay runs them, in two processes) give process()'s records, with a
-    sensor fault on the way, but for /daq/timing and /truth/pose (which only process()
-    writes); the stats split along the same line."""
-    cfg = load_config(
-        None,
-        environ={
-            "POSD_HAL__OPTIONS__FAULTS": '[{kind = "adc_stuck", role = "yaw_rate", '
-            'start_s = 2.5, end_s = 2.8, code = "high"}]'
-        },
-    )
-    backend = create_backend(cfg.hal)
-    backend.open()
-    ticks = list(backend_ticks(backend, uniform_times(PERIOD, PERIOD, 400), PERIOD))
-    backend.close()
-    first_truth = ticks[0][1].truth
-    whole, sensor, estimate = (_virtual_pipeline(cfg, backend, first_truth) for _ in range(3))
-    for tick, snapshot in ticks:
-        expected = [
-            r for r in whole.process(tick, snapshot) if r[0] not in ("/daq/timing", "/truth/pose")
-        ]
-        frame, sensor_records = sensor.sensor_frame(tick, snapshot)
-        got = sensor_records + estimate.process_frame(tick.index, frame)
-        assert repr(got) == repr(expected), tick.index  # repr: NaN-safe, bit for bit
-    assert whole.stats.sensor_faults == sensor.stats.sensor_faults == 1
-    assert whole.stats.invalid_samples == sensor.stats.invalid_samples > 0
-    assert whole.stats.fused == estimate.stats.fused == whole.stats.ticks == 400
-    assert whole.stats.last_pose == estimate.stats.last_pose

@@ -1,10 +1,9 @@
 """``posd replay``: the prefilters and the filter run again from a log's raw topics.
 
-Each recorded tick is rebuilt from ``/raw/counter/*`` and ``/raw/adc|code/*`` alone (the
-same reconstruction as :func:`daq.pipeline.snapshots_from_mcap`, on the faster chunk scan
-of :mod:`services.audit.mcap_read`; a test checks the two agree) and pushed through a
-:class:`daq.pipeline.Pipeline` built the way the daemon builds it, from the recorded
-config (the ``posd`` metadata record) or from ``--config FILE``:
+Each recorded tick is rebuilt from ``/raw/counter/*`` and ``/raw/adc|code/*`` alone
+(:func:`raw_ticks`, the one reader of the raw topics) and pushed through the pipeline
+:func:`services.assembly.build_pipeline` builds, the daemon's, from the recorded config
+(the ``posd`` metadata record) or from ``--config FILE``:
 
 - channels and tick rate: always the recorded ones (the raw topics fix them);
 - prefilter, fusion, ``[start]``, ``[vehicle]``, ``daq.stale_after_ms``,
@@ -15,60 +14,60 @@ config (the ``posd`` metadata record) or from ``--config FILE``:
   from the quaternions);
 - a ``backend reopened`` diagnostic resets the counters' last travel, as the daemon did.
 
-The replayed ``/estimate/state`` of every tick is compared with the recorded one: the
-same keys and the same values of the same types, every float with the same bits, count
-as bit-identical (checked on :mod:`orjson`'s normal form of both, which is exact and a
-tenth of the cost of writing posd's own JSON text; :func:`normal_form`); otherwise the
-position and heading deviation enter the max and RMS.
+One process. Without an output file the sensor stage runs a block of ticks at a time
+(:class:`daq.bulk.BulkSensorStage`: numpy per channel, ``sosfilt`` for the prefilters)
+and the estimate stage tick by tick (:meth:`Pipeline.process_frame`; the baselines, which
+feed only ``/baseline/*/pose``, are not stepped); with one (``--out``), every tick goes
+through :meth:`Pipeline.process`, which builds every record the daemon writes.
 
-Two cores: by default the log is read, and the states compared, in a forked reader
-process (:func:`replay_ticks`, :class:`_ProcessTicks`), while this process runs the
-pipeline; without an output file the reader process also runs the pipeline's sensor
-stage (:meth:`Pipeline.sensor_frame`) and this one only the estimate stage, which evens
-out the two processes' work. ``replay_log(..., reader_process=False)`` does all of it
-here, with the same result (tested). ``python -m bench.replay`` measures both.
+What is compared: the replayed ``/estimate/state`` of every tick with the recorded one
+of the same ``tick``. Bit-identical means the replayed message's bytes
+(:func:`daq.messages.encode`, the codec the daemon writes with) equal the recorded
+payload, or else both decode (``orjson``) to the same keys with the same values of the
+same types, every float with the same bits (:func:`same_values`: ``-0.0`` is not ``0.0``,
+``1`` is not ``1.0``); otherwise the position and heading deviation enter the max and RMS.
 """
 
 from __future__ import annotations
 
 import math
-import os
 import sys
 import time
-from collections.abc import Callable, Generator, Iterator, Sequence
-from dataclasses import asdict, dataclass, field, fields
-from operator import attrgetter
+from collections.abc import Iterator, Sequence
+from dataclasses import asdict, dataclass, field
+from itertools import islice
 from pathlib import Path
-from typing import Any, TypeVar
+from typing import Any
 
-from orjson import dumps as _orjson_dumps
-from orjson import loads as _orjson_loads
+from orjson import loads
 
 from daq import messages as m
+from daq.bulk import BulkSensorStage, RoleColumns, TickBlock
 from daq.pipeline import (
     RECORDS_ALL,
     RECORDS_STATE,
-    ChannelInfo,
     Pipeline,
     encoder_for_topic,
     is_raw_sample_topic,
 )
 from daq.sampler import Tick
-from fusion.types import Pose2D, SensorFrame, VehicleGeometry
+from fusion.types import Pose2D, VehicleGeometry
 from hal.clock import WallClock
 from hal.types import ChannelKind, Reason, Role, Sample, Snapshot
+from services.assembly import build_pipeline, start_pose, vehicle_geometry
 from services.audit.errors import AuditError, OutputError
-from services.audit.mcap_read import McapLog, ProgressFn, RawMessage, decode, scan_json
-
-T = TypeVar("T")
+from services.audit.mcap_read import McapLog, ProgressFn
 
 STATE_TOPIC = "/estimate/state"
+START_TOPIC = "/estimate/start"
 PASS_THROUGH = ("/truth/pose", "/raw/can")
 """topics copied verbatim into the replayed log (not produced by the pipeline)"""
 DIAGNOSTICS = "/diagnostics"
 PIPELINE_DIAGNOSTICS = frozenset({"posd.sensor", "posd.fusion"})
 """/diagnostics sources the replayed pipeline writes anew; the others (daemon, HAL, bus,
 sampler, MCAP writer) are copied from the recorded log"""
+BLOCK_TICKS = 2048
+"""ticks per block of the bulk sensor stage (memory stays bounded on any log length)"""
 
 
 # -- config -------------------------------------------------------------------------------
@@ -76,18 +75,15 @@ sampler, MCAP writer) are copied from the recorded log"""
 
 def recorded_config(log: McapLog) -> Any:
     """The effective config the daemon recorded (``posd`` metadata ``config_json``)."""
-    import json
-
     from pydantic import ValidationError
 
     from services.config import PosdConfig, format_errors
 
-    md = log.posd_metadata()
-    text = md.get("config_json")
+    text = log.posd_metadata().get("config_json")
     if not text:
         raise AuditError(f"{log.path}: the posd metadata record has no config_json")
     try:
-        return PosdConfig.model_validate(json.loads(text))
+        return PosdConfig.model_validate(loads(text))
     except ValueError as exc:
         if isinstance(exc, ValidationError):
             detail = format_errors(exc, source="recorded config").splitlines()[0]
@@ -115,38 +111,27 @@ def wall_clock(log: McapLog) -> WallClock:
         raise AuditError(f"{log.path}: posd metadata lacks the clock mapping ({exc})") from None
 
 
-def vehicle_geometry(config: Any, recorded: Any) -> VehicleGeometry:
+def replay_geometry(config: Any, recorded: Any) -> VehicleGeometry:
     """``[vehicle]`` of the replay config, else of the recorded one, else the recorded
-    backend's nominal geometry (as :meth:`services.daemon.Daemon._geometry`)."""
+    backend's nominal geometry (as the daemon's)."""
     from hal.errors import HalError
     from hal.registry import create_backend
-    from services.config import nominal_geometry
 
-    for cfg in (config, recorded):
-        if cfg.vehicle is not None:
-            return cfg.vehicle.geometry()
-    try:
-        backend = create_backend(recorded.hal)  # validates options, opens nothing
-    except HalError as exc:
+    backend = None
+    if config.vehicle is None and recorded.vehicle is None:
+        try:
+            backend = create_backend(recorded.hal)  # validates options, opens nothing
+        except HalError as exc:
+            raise AuditError(
+                f"cannot get the vehicle geometry of the recorded backend: {exc}"
+            ) from None
+    geometry = vehicle_geometry((config, recorded), backend)
+    if geometry is None:
         raise AuditError(
-            f"cannot get the vehicle geometry of the recorded backend: {exc}"
-        ) from None
-    geometry = nominal_geometry(backend)
-    if geometry is not None:
-        return geometry
-    raise AuditError(
-        f"no [vehicle] table in the config and backend {recorded.hal.backend!r} has no "
-        "nominal geometry"
-    )
-
-
-def _channels(recorded: Any) -> list[ChannelInfo]:
-    return [
-        ChannelInfo(
-            c.name, c.role, ChannelKind.COUNTER if c.kind == "counter" else ChannelKind.CODE
+            f"no [vehicle] table in the config and backend {recorded.hal.backend!r} has no "
+            "nominal geometry"
         )
-        for c in recorded.hal.channels
-    ]
+    return geometry
 
 
 def yaw_from_planar_quaternion(z: float, w: float) -> float:
@@ -167,522 +152,163 @@ def yaw_from_planar_quaternion(z: float, w: float) -> float:
     return base
 
 
-# -- raw topics -> snapshots ---------------------------------------------------------------
+def _first_pose(log: McapLog, topic: str, wall: WallClock) -> Pose2D | None:
+    """The first pose on a ``foxglove.PoseInFrame`` topic (heading recovered exactly from
+    its quaternion), stamped on the monotonic clock; None if the topic has none."""
+    if topic not in log.topics():
+        return None
+    for _topic, log_time, _pt, payload in log.messages([topic]):
+        try:
+            pose = loads(payload)["pose"]
+            q, p = pose["orientation"], pose["position"]
+            theta = yaw_from_planar_quaternion(q["z"], q["w"])
+            return Pose2D(wall.to_monotonic_ns(log_time), p["x"], p["y"], theta)
+        except (ValueError, KeyError, TypeError) as exc:
+            raise _bad_payload(log, topic, exc) from None
+    return None
 
 
-def recorded_snapshots(
-    log: McapLog | Sequence[McapLog],
-    extra_topics: tuple[str, ...] = (),
+def _bad_payload(log: McapLog, topic: str, exc: BaseException) -> AuditError:
+    """The one-line error for a payload on ``topic`` that is not what posd writes."""
+    if isinstance(exc, KeyError):
+        why = f"no field {exc}"
+    elif type(exc).__name__ == "JSONDecodeError":
+        why = f"not JSON ({exc})"
+    else:
+        why = f"{type(exc).__name__}: {exc}"
+    at = getattr(log, "at", None)
+    where = f"byte {at}: " if at is not None else ""
+    return AuditError(f"{log.path}: {where}a message on {topic} is not one posd writes: {why}")
+
+
+# -- the raw topics: the one reader -------------------------------------------------------
+
+
+@dataclass(slots=True)
+class RawTick:
+    """One recorded tick: its index and time (monotonic ns: the last sample's time plus
+    its age at the tick), its raw samples ``(topic, decoded message)`` in file order, and
+    the messages of the extra topics seen since the previous tick
+    ``(topic, log_time, payload)``."""
+
+    index: int
+    t_ns: int
+    samples: list[tuple[str, dict[str, Any]]]
+    other: list[tuple[str, int, bytes]]
+
+
+def raw_ticks(
+    logs: McapLog | Sequence[McapLog],
+    extra_topics: Sequence[str] = (),
     *,
     progress: ProgressFn | None = None,
-) -> Generator[tuple[Tick, Snapshot, list[tuple[str, int, bytes]]], None, None]:
-    """``(Tick, Snapshot, other)`` per recorded tick from the raw topics, as
-    :func:`daq.pipeline.snapshots_from_mcap`; ``other`` holds the messages of
-    ``extra_topics`` seen since the previous tick (``(topic, log_time, payload)``).
-    Several logs (the rotated files of one run, in order) are read as one.
-
-    The hot loop of ``posd replay``'s reading (about 7 messages per tick): messages come a
-    chunk at a time, payloads are decoded as :func:`~services.audit.mcap_read.decode`
-    does, roles and reasons are looked up by value (:func:`_recorded_rows`), and samples,
-    snapshots and ticks are built by :func:`_slots_builder` (the same objects as their
-    constructors build; :func:`_built_tick`)."""
-    built = _built_tick
-    for row in _recorded_rows(log, extra_topics, progress):
-        yield built(row)
-
-
-TickRow = tuple[int, int, dict[Role, tuple[Any, ...]], bool, list[tuple[str, int, bytes]]]
-"""one recorded tick before its objects are built: ``(index, t_tick_ns, {role: Sample
-fields in order}, any sample invalid, other)`` (plain values: cheap to pickle)"""
-
-
-def _built_tick(row: TickRow) -> tuple[Tick, Snapshot, list[tuple[str, int, bytes]]]:
-    index, t_tick, fields_by_role, faulty, other = row
-    new_sample = _new_sample
-    samples = {role: new_sample(*values) for role, values in fields_by_role.items()}
-    faults = tuple(s for s in samples.values() if not s.valid) if faulty else ()
-    return (
-        _new_tick(index, t_tick, t_tick, 0, 0, (), False),
-        _new_snapshot(t_tick, samples, None, 0, faults),
-        other,
-    )
-
-
-def _recorded_rows(
-    log: McapLog | Sequence[McapLog],
-    extra_topics: tuple[str, ...],
-    progress: ProgressFn | None,
-) -> Generator[TickRow, None, None]:
-    """:func:`recorded_snapshots` before the objects are built."""
-    logs = [log] if isinstance(log, McapLog) else list(log)
+) -> Iterator[RawTick]:
+    """Every recorded tick of ``logs`` (the rotated files of one run, in order, read as
+    one) from its raw topics; a file cut short by a crash is read up to its last whole
+    record. Raises :class:`AuditError` for a log without raw samples or with a raw
+    payload posd does not write."""
+    logs = [logs] if isinstance(logs, McapLog) else list(logs)
     for one in logs:
         if not any(map(is_raw_sample_topic, one.topics())):
             raise AuditError(f"{one.path}: no /raw/* topics to replay from")
-    seen = False
-    current: int | None = None
-    samples: dict[Role, tuple[Any, ...]] = {}
-    faulty = False
-    t_tick = 0
-    other: list[tuple[str, int, bytes]] = []
     extras = set(extra_topics)
-    counter_topic: dict[str, bool] = {}
-    layout_values = _raw_layouts(logs)
-    scan, text_of, slow_decode = scan_json, bytes.decode, decode
-    roles, reasons = _ROLE_BY_VALUE, _REASON_BY_VALUE
-    counter_kind, code_kind, nan = ChannelKind.COUNTER, ChannelKind.CODE, math.nan
-    for batch in _chained(logs, extra_topics, progress):
-        for topic, log_time, _publish_time, payload in batch:
-            if topic in extras:
-                other.append((topic, log_time, payload))
-                continue
-            seen = True
-            is_counter = counter_topic.get(topic)
-            if is_counter is None:
-                is_counter = counter_topic[topic] = topic.startswith("/raw/counter/")
-            values_of = layout_values.get(topic)
-            fields = None if values_of is None else values_of(payload)
-            if fields is not None:  # posd's own layout: the fields in key order, exact
-                tick_index = fields[1]
-            else:
-                # decode(payload), inlined: the scanner directly when it takes the whole
-                # payload
+    tick: RawTick | None = None
+    other: list[tuple[str, int, bytes]] = []
+    total = sum(_size(one) for one in logs)
+    done = 0
+    for one in logs:
+        topics = [t for t in one.topics() if is_raw_sample_topic(t)] + list(extra_topics)
+
+        def step(n: int, _total: int, base: int = done) -> None:
+            assert progress is not None
+            progress(base + n, total)
+
+        for batch in one.message_batches(topics, progress=None if progress is None else step):
+            for topic, log_time, _publish_time, payload in batch:
+                if topic in extras:
+                    other.append((topic, log_time, payload))
+                    continue
                 try:
-                    text = text_of(payload, "utf-8", "surrogatepass")
-                    msg, end = scan(text, 0)
-                    if end != len(text):
-                        msg = slow_decode(payload)
-                except Exception:  # decode raises the exact error json.loads would
-                    msg = slow_decode(payload)
-                tick_index = msg["tick"]
-            if tick_index != current and current is not None:
-                yield current, t_tick, samples, faulty, other
-                samples = {}
-                faulty = False
-                other = []
-            current = tick_index
-            if fields is not None:
-                if is_counter:  # _COUNTER_KEYS + _TAIL_KEYS, in order
-                    (t_ns, _tick, channel, role_value, raw, count, value, valid,
-                     reason_value, detail) = fields  # fmt: skip
-                    t_tick = t_ns
-                else:  # _CODE_KEYS + _TAIL_KEYS
-                    (t_ns, _tick, channel, role_value, raw, value, age_ns, valid,
-                     reason_value, detail) = fields  # fmt: skip
-                    t_tick = t_ns + age_ns
-                    count = None
-            else:
-                t_ns = msg["t_ns"]
-                if is_counter:
-                    value = msg["travel_m"]
-                    t_tick = t_ns
-                else:
-                    value = msg["value"]
-                    t_tick = t_ns + msg.get("age_ns", 0)
-                channel = msg["channel"]
-                role_value = msg["role"]
-                raw = msg["raw"]
-                valid = msg["valid"]
-                reason_value = msg["reason"]
-                count = msg.get("count") if is_counter else None
-                detail = msg.get("detail", "")
-            try:
-                role = roles[role_value]
-            except (KeyError, TypeError):
-                role = Role(role_value)
-            try:
-                reason = reasons[reason_value]
-            except (KeyError, TypeError):
-                reason = Reason(reason_value)
-            if not valid:
-                faulty = True
-            samples[role] = (  # the fields of Sample, in order
-                channel,
-                role,
-                counter_kind if is_counter else code_kind,
-                raw,
-                nan if value is None else float(value),
-                t_ns,
-                valid,
-                reason,
-                count,
-                detail,
-            )
-    if current is not None and samples:
-        yield current, t_tick, samples, faulty, other
-    if not seen:
+                    msg = loads(payload)
+                    index = msg["tick"]
+                    t_ns = msg["t_ns"]
+                    if not topic.startswith("/raw/counter/"):  # a code: plus its age
+                        t_ns += msg.get("age_ns", 0)
+                except (ValueError, KeyError, TypeError) as exc:
+                    raise _bad_payload(one, topic, exc) from None
+                if tick is None or index != tick.index:
+                    if tick is not None:  # the messages since its samples are its own
+                        tick.other += other
+                        yield tick
+                        other = []
+                    tick = RawTick(index, t_ns, [], other)
+                    other = []
+                tick.t_ns = t_ns
+                tick.samples.append((topic, msg))
+        done += _size(one)
+    if tick is None:
         raise AuditError(
             f"{logs[0].path}: the /raw/* topics hold no samples (the backend delivered no data): "
             "nothing to replay"
         )
+    tick.other += other
+    yield tick
 
 
-_COUNTER_KEYS = ("t_ns", "tick", "channel", "role", "raw", "count", "travel_m", "valid")
-_CODE_KEYS = ("t_ns", "tick", "channel", "role", "raw", "value", "age_ns", "valid")
-_TAIL_KEYS = ("reason", "detail")
-
-
-def _raw_layouts(logs: Sequence[McapLog]) -> dict[str, Callable[[bytes], Any]]:
-    """Per raw topic, the exact decoder of posd's own layout of its samples
-    (:class:`~services.audit.mcap_read.FlatLayout` of ``posd.RawCounter`` on
-    ``/raw/counter/*``, of ``posd.RawCode`` on the others), when its schema is that one
-    and the layout's keys are the ones :func:`_recorded_rows` unpacks; a payload it
-    does not match (None) is decoded as JSON. A topic without one is always JSON."""
-    from services.audit.mcap_read import raw_sample_layouts
-
-    layouts = raw_sample_layouts()
-    counter, code = m.RawCounterMessage.schema_name, m.RawCodeMessage.schema_name
-    wanted = {counter: _COUNTER_KEYS + _TAIL_KEYS, code: _CODE_KEYS + _TAIL_KEYS}
-    found: dict[str, Callable[[bytes], Any]] = {}
-    for one in logs:
-        for topic in one.topics():
-            if not is_raw_sample_topic(topic) or topic in found:
-                continue
-            schema = one.schema_name(topic)
-            kind = counter if topic.startswith("/raw/counter/") else code
-            layout = layouts.get(schema)
-            if schema == kind and layout is not None and layout.keys == wanted[kind]:
-                found[topic] = layout.values
-    return found
-
-
-_ROLE_BY_VALUE: dict[object, Role] = {r.value: r for r in Role}
-_REASON_BY_VALUE: dict[object, Reason] = {r.value: r for r in Reason}
-
-
-def _slots_builder(cls: type[T], name: str) -> Callable[..., T]:
-    """A positional constructor for the frozen, slotted dataclass ``cls`` that sets its
-    slots directly (what its generated ``__init__`` does through ``object.__setattr__``,
-    a third of the cost). Every field is passed; ``cls`` itself when it has a
-    ``__post_init__`` or is not a slotted dataclass (the builder would skip something).
-    ``name``: the module-level name it is bound to (so that pickle finds it).
-    """
-    names = tuple(f.name for f in fields(cls))  # type: ignore[arg-type]
-    slots = getattr(cls, "__slots__", ())
-    if hasattr(cls, "__post_init__") or tuple(slots) != names:
-        return cls
-    setters = [getattr(cls, name).__set__ for name in names]
-    new = object.__new__
-    scope: dict[str, Any] = {"new": new, "cls": cls}
-    scope.update({f"set_{k}": st for k, st in enumerate(setters)})
-    args = ", ".join(names)
-    body = "".join(f"    set_{k}(obj, {name})\n" for k, name in enumerate(names))
-    exec(f"def build({args}):\n    obj = new(cls)\n{body}    return obj\n", scope)
-    build: Callable[..., T] = scope["build"]
-    build.__doc__ = f"{cls.__name__}({args}), built slot by slot"
-    build.__module__ = __name__
-    build.__name__ = build.__qualname__ = name
-    return build
-
-
-_new_sample = _slots_builder(Sample, "_new_sample")
-_new_snapshot = _slots_builder(Snapshot, "_new_snapshot")
-_new_tick = _slots_builder(Tick, "_new_tick")
-_new_frame = _slots_builder(SensorFrame, "_new_frame")
-
-
-def _chained(
-    logs: list[McapLog], extra_topics: tuple[str, ...], progress: ProgressFn | None
-) -> Iterator[list[RawMessage]]:
-    """The raw topics and ``extra_topics`` of ``logs``, one after the other, a chunk's
-    messages at a time; progress over the bytes of all of them."""
-    total = sum(log_file_size(one) for one in logs)
-    done = 0
-    for one in logs:
-        raw = [t for t in one.topics() if is_raw_sample_topic(t)]
-        base = done
-
-        def step(n: int, _total: int, base: int = base) -> None:
-            if progress is not None:
-                progress(base + n, total)
-
-        yield from one.message_batches(
-            [*raw, *extra_topics], progress=step if progress is not None else None
-        )
-        done += log_file_size(one)
-
-
-# -- reading in a second process ---------------------------------------------------------
-
-READER_BATCH_TICKS = 64
-"""ticks per message from the reader process (about 20 kB pickled)"""
-
-
-def reader_process_available() -> bool:
-    """Whether :func:`replay_ticks` reads in a forked process here: two CPUs or more
-    (on one, the second process only adds its own cost), POSIX ``fork``, and (Python >=
-    3.12, which warns about forking a multi-threaded process) one thread."""
-    import multiprocessing
-
-    if (os.cpu_count() or 1) < 2 or "fork" not in multiprocessing.get_all_start_methods():
-        return False
-    return sys.version_info < (3, 12) or _os_threads() == 1
-
-
-def _os_threads() -> int:
+def _size(log: McapLog) -> int:
     try:
-        with open("/proc/self/status", encoding="ascii") as fh:
-            for line in fh:
-                if line.startswith("Threads:"):
-                    return int(line.split()[1])
-    except (OSError, ValueError):
-        pass
-    import threading
-
-    return threading.active_count()
+        return log.path.stat().st_size
+    except OSError:
+        return 0
 
 
-def replay_ticks(
-    logs: Sequence[McapLog],
-    extra_topics: tuple[str, ...] = (),
-    *,
-    progress: ProgressFn | None = None,
-    process: bool | None = None,
-) -> Iterator[tuple[Tick, Snapshot, list[tuple[str, int, bytes]]]]:
-    """:func:`recorded_snapshots`, read in a second process (``process``: True; None:
-    when :func:`reader_process_available`): a forked child scans, decompresses and
-    decodes the file and sends the ticks here in batches, as plain :data:`TickRow` values
-    (cheap to pickle), so this process only unpickles them and builds the objects (a
-    third of the cost of reading) and the two run on two cores. The same
-    ticks, the same errors (the child's exception is raised here, after the ticks read
-    before it) and the same :attr:`McapLog.report` afterwards as in process."""
-    source = _tick_source(logs, extra_topics, progress, process, compare_topic=None)
-    try:
-        yield from source.ticks()
-    finally:
-        source.close()
-
-
-class _InlineTicks:
-    """Ticks read here, and the replayed states compared here (no second process)."""
-
-    runs_sensor_stage = False
-    """the pipeline's sensor stage runs in the caller (see :class:`_ProcessTicks`)"""
-
-    def __init__(
-        self,
-        logs: Sequence[McapLog],
-        extra_topics: tuple[str, ...],
-        progress: ProgressFn | None,
-        compare_topic: str | None,
-    ) -> None:
-        self._items = recorded_snapshots(logs, extra_topics, progress=progress)
-        self._topic = compare_topic
-        self._comparison = _StateComparison()
-        self._recorded: list[bytes] = []
-
-    def ticks(self) -> Iterator[tuple[Tick, Snapshot, list[tuple[str, int, bytes]]]]:
-        topic = self._topic
-        for tick, snapshot, other in self._items:
-            if topic is not None:
-                self._recorded, other = _split_recorded(other, topic)
-            yield tick, snapshot, other
-
-    def frames(self) -> Iterator[tuple[int, SensorFrame]]:
-        raise RuntimeError("the sensor stage runs in the caller: read ticks()")
-
-    def compare(self, replayed: list[dict[str, Any]]) -> None:
-        """The replayed states of the tick last yielded (usually one)."""
-        self._comparison.tick(self._recorded, replayed)
-        self._recorded = []
-
-    def finish(self) -> _ComparisonResult:
-        return self._comparison.result()
-
-    def close(self) -> None:
-        self._items.close()
-
-
-class _ProcessTicks:
-    """Ticks read by a forked child (see :func:`replay_ticks`), which also compares the
-    replayed states with the recorded ones: they are sent to it pickled, and a thread of
-    the child compares them while its main thread reads on. The child keeps the
-    recorded states of each tick and pairs them with that tick's replayed ones, in
-    order, exactly as :class:`_InlineTicks` does.
-
-    Each replayed state goes as its normal form (:func:`normal_form`, made here: ~1.5
-    us, and a few bytes to pickle, where the message's dicts cost more to pickle and
-    unpickle), or as the message itself where it has none (:attr:`send_normal_forms`).
-
-    ``sensor_stage`` (a replay that writes no file): a factory of the replay's
-    :class:`~daq.pipeline.Pipeline` from the first tick's time. The child builds one
-    and runs its sensor stage on every tick (:meth:`Pipeline.sensor_frame`, with the
-    counter resets of the recorded ``backend reopened`` diagnostics), and sends the
-    :class:`~fusion.types.SensorFrame` of each tick (:meth:`frames`) instead of its
-    samples: this process then runs only the estimate stage
-    (:meth:`Pipeline.process_frame`). The frames are the ones the inline replay builds,
-    bit for bit (their fields are pickled exactly), so the states are too (tested); the
-    sensor stage's other records (faults, raw and ``/sensor/*`` messages) are the
-    child's and not used, as a replay that writes no file does not use them."""
-
-    send_normal_forms = True
-    """False: send every replayed state as its message (the comparison is the same; the
-    tests pin both)"""
-
-    def __init__(
-        self,
-        logs: Sequence[McapLog],
-        extra_topics: tuple[str, ...],
-        progress: ProgressFn | None,
-        compare_topic: str | None,
-        sensor_stage: Callable[[int], Pipeline] | None = None,
-    ) -> None:
-        import multiprocessing
-        import pickle
-
-        self._logs = list(logs)
-        self._progress = progress
-        self._dumps = pickle.dumps
-        self._loads = pickle.loads
-        self._pending: list[list[dict[str, Any] | bytes]] = []
-        self.runs_sensor_stage = sensor_stage is not None
-        """the child runs the sensor stage: read :meth:`frames`, not :meth:`ticks`"""
-        ctx = multiprocessing.get_context("fork")
-        self._conn, child_conn = ctx.Pipe(duplex=True)
-        self._child = ctx.Process(
-            target=_reader_main,
-            args=(
-                child_conn,
-                self._conn,
-                self._logs,
-                extra_topics,
-                progress is not None,
-                compare_topic,
-                sensor_stage,
-            ),
-            name="posd-replay-reader",
-            daemon=True,
+def tick_and_snapshot(tick: RawTick) -> tuple[Tick, Snapshot]:
+    """The :class:`~daq.sampler.Tick` and HAL :class:`~hal.types.Snapshot` the daemon
+    processed at a recorded tick (raises ValueError, KeyError or TypeError for a sample
+    that is not one posd writes)."""
+    samples: dict[Role, Sample] = {}
+    for topic, msg in tick.samples:
+        counter = topic.startswith("/raw/counter/")
+        value = msg["travel_m"] if counter else msg["value"]
+        role = Role(msg["role"])
+        samples[role] = Sample(
+            channel=msg["channel"],
+            role=role,
+            kind=ChannelKind.COUNTER if counter else ChannelKind.CODE,
+            raw=msg["raw"],
+            value=math.nan if value is None else float(value),
+            t_ns=msg["t_ns"],
+            valid=msg["valid"],
+            reason=Reason(msg["reason"]),
+            count=msg.get("count") if counter else None,
+            detail=msg.get("detail", ""),
         )
-        self._child.start()
-        child_conn.close()
-
-    def _died(self) -> AuditError:
-        self._child.join(5.0)
-        return AuditError(
-            f"{self._logs[0].path}: the replay's reader process ended without a result "
-            f"(exit code {self._child.exitcode})"
-        )
-
-    def _send(self, message: tuple[str, Any]) -> None:
-        try:
-            self._conn.send_bytes(self._dumps(message, -1))
-        except OSError:  # the child is gone (EPIPE, ECONNRESET)
-            raise self._died() from None
-
-    def _receive(self) -> tuple[str, Any]:
-        try:
-            kind, body, done = self._loads(self._conn.recv_bytes())
-        except (EOFError, OSError):
-            raise self._died() from None
-        if done is not None and self._progress is not None:
-            self._progress(*done)
-        if kind == "error":
-            raise body
-        return kind, body
-
-    def ticks(self) -> Iterator[tuple[Tick, Snapshot, list[tuple[str, int, bytes]]]]:
-        if self.runs_sensor_stage:
-            raise RuntimeError("the reader process runs the sensor stage: read frames()")
-        built = _built_tick  # the child sends rows: the objects are built here
-        for body in self._batches():
-            yield from map(built, body)
-
-    def frames(self) -> Iterator[tuple[int, SensorFrame]]:
-        """``(tick index, SensorFrame)`` per tick, when the child runs the sensor stage."""
-        if not self.runs_sensor_stage:
-            raise RuntimeError("the reader process sends ticks: read ticks()")
-        new_frame = _new_frame
-        for body in self._batches():
-            for index, fields_ in body:
-                yield index, new_frame(*fields_)
-
-    def _batches(self) -> Iterator[list[Any]]:
-        """The child's batches, in order."""
-        while True:
-            kind, body = self._receive()
-            if kind == "ticks":
-                yield body
-            elif kind == "end":
-                for one, report in zip(self._logs, body, strict=True):
-                    one.report = report
-                return
-
-    def compare(self, replayed: list[dict[str, Any]]) -> None:
-        # sent a batch of ticks at a time (one pickle of 64 ticks' states shares what
-        # they share; a message's dicts are kept: the pipeline does not touch them again)
-        if self.send_normal_forms:
-            normal = normal_form
-            self._pending.append([normal(msg) or msg for msg in replayed])
-        else:
-            self._pending.append(list(replayed))
-        if len(self._pending) >= READER_BATCH_TICKS:
-            self._send_pending()
-
-    def _send_pending(self) -> None:
-        self._send(("states", self._pending))
-        self._pending = []
-
-    def finish(self) -> _ComparisonResult:
-        self._send_pending()
-        self._send(("done", None))
-        kind, body = self._receive()
-        if kind != "compared":  # pragma: no cover - the protocol has no other answer
-            raise AuditError(f"the replay's reader process answered {kind!r}")
-        result: _ComparisonResult = body
-        return result
-
-    def close(self) -> None:
-        self._conn.close()
-        self._child.join(5.0)
-        if self._child.is_alive():  # stopped early: the child may block on a send
-            self._child.terminate()
-            self._child.join(5.0)
+    faults = tuple(s for s in samples.values() if not s.valid)
+    t = tick.t_ns
+    return Tick(tick.index, t, t, 0, 0, (), False), Snapshot(t, samples, None, 0, faults)
 
 
-def _keep_recorded(
-    rows: Iterator[TickRow], topic: str, keep: Callable[[list[bytes]], None]
-) -> Iterator[TickRow]:
-    """``rows`` with each tick's payloads on ``topic`` taken out and passed to ``keep``."""
-    for index, t_tick, fields_by_role, faulty, other in rows:
-        states, other = _split_recorded(other, topic)
-        keep(states)
-        yield index, t_tick, fields_by_role, faulty, other
+def recorded_snapshots(path: str | Path) -> Iterator[tuple[Tick, Snapshot]]:
+    """``(Tick, Snapshot)`` per recorded tick of the log at ``path``, from its raw topics
+    (to push a log through a :class:`~daq.pipeline.Pipeline` again)."""
+    for tick in raw_ticks(McapLog.open(path, full_pass=False)):
+        yield tick_and_snapshot(tick)
 
 
-def _frames(
-    rows: Iterator[TickRow], sensor_stage: Callable[[int], Pipeline]
-) -> Iterator[tuple[int, tuple[Any, ...]]]:
-    """The sensor stage of the replay on ``rows`` (in the reader process; see
-    :class:`_ProcessTicks`): ``(tick index, the SensorFrame's fields in order)`` per
-    tick, with the counters reset where the daemon reset them (:class:`_Reopenings`)."""
-    pipeline: Pipeline | None = None
-    reopenings: _Reopenings | None = None
-    frame_fields = attrgetter(*(f.name for f in fields(SensorFrame)))  # a tuple, in order
-    for row in rows:
-        tick, snapshot, other = _built_tick(row)
-        if pipeline is None:
-            pipeline = sensor_stage(snapshot.t_ns)
-            reopenings = _Reopenings(pipeline.wall_offset_ns)
-        assert reopenings is not None
-        for topic, log_time, payload in other:
-            if topic == DIAGNOSTICS:
-                reopenings.note(log_time, decode(payload))
-        if reopenings.due(snapshot.t_ns):
-            pipeline.reset_counters()
-        yield tick.index, frame_fields(pipeline.sensor_frame(tick, snapshot)[0])
+# -- stepping -----------------------------------------------------------------------------
 
 
 class _Reopenings:
     """The recorded ``backend reopened`` diagnostics (``posd.hal``): the daemon forgot
-    the counters' last travel when the device came back, so the replay resets them
-    (:meth:`Pipeline.reset_counters`) at the first tick at or after each one's time.
-    ``offset_ns``: monotonic -> wall (the diagnostics' log times are wall times)."""
+    the counters' last travel when the device came back, so the replay resets them at
+    the first tick at or after each one's time. ``offset_ns``: monotonic -> wall (the
+    diagnostics' log times are wall times)."""
 
     def __init__(self, offset_ns: int) -> None:
         self.offset_ns = offset_ns
         self._times: list[int] = []
 
     def note(self, log_time: int, diagnostic: dict[str, Any]) -> None:
-        """One recorded ``/diagnostics`` message (decoded) and its log time, ns."""
         if diagnostic.get("name", "") == "posd.hal" and "reopened" in diagnostic.get("message", ""):
             self._times.append(log_time)
 
@@ -696,174 +322,96 @@ class _Reopenings:
         return due
 
 
-def _split_recorded(
-    other: list[tuple[str, int, bytes]], topic: str
-) -> tuple[list[bytes], list[tuple[str, int, bytes]]]:
-    """A tick's other messages split into the payloads on ``topic`` (the recorded states
-    the comparison keeps) and the rest (what the replay passes on)."""
-    return [p for t, _lt, p in other if t == topic], [o for o in other if o[0] != topic]
+class _Replay:
+    """The replay's loop: the recorded ticks through the pipeline (made at the first
+    tick), the recorded states kept for the comparison, the recorded diagnostics noted
+    (and, with ``writer``, copied there with the pass-through topics)."""
 
+    def __init__(
+        self, log: McapLog, make: Any, wall: WallClock, writer: _ReplayWriter | None
+    ) -> None:
+        self.log = log
+        self.make = make
+        self.writer = writer
+        self.reopenings = _Reopenings(wall.offset_ns)
+        self.comparison = _StateComparison(log)
+        self.pipeline: Pipeline | None = None
 
-def _tick_source(
-    logs: Sequence[McapLog],
-    extra_topics: tuple[str, ...],
-    progress: ProgressFn | None,
-    process: bool | None,
-    compare_topic: str | None,
-    sensor_stage: Callable[[int], Pipeline] | None = None,
-) -> _InlineTicks | _ProcessTicks:
-    """The reader process when ``process`` (None: :func:`reader_process_available`, and
-    reading here if no process can be started), else reading here. ``sensor_stage``: see
-    :class:`_ProcessTicks` (not used when reading here)."""
-    if process is False or (process is None and not reader_process_available()):
-        return _InlineTicks(logs, extra_topics, progress, compare_topic)
-    try:
-        return _ProcessTicks(logs, extra_topics, progress, compare_topic, sensor_stage)
-    except OSError:  # no process to be had (limits)
-        if process:
-            raise
-        return _InlineTicks(logs, extra_topics, progress, compare_topic)
+    def _recorded(self, tick: RawTick) -> bool:
+        """The tick's other messages taken in; whether the counters reset before it."""
+        writer = self.writer
+        for topic, log_time, payload in tick.other:
+            if topic == STATE_TOPIC:
+                self.comparison.recorded(payload)
+            elif topic == DIAGNOSTICS:
+                try:
+                    diag = loads(payload)
+                    name = diag.get("name", "")
+                except (ValueError, AttributeError) as exc:
+                    raise _bad_payload(self.log, topic, exc) from None
+                self.reopenings.note(log_time, diag)
+                if writer is not None and name not in PIPELINE_DIAGNOSTICS:
+                    writer.write(topic, log_time, payload)
+            elif writer is not None:
+                writer.write(topic, log_time, payload)
+        return self.reopenings.due(tick.t_ns)
 
-
-def _reader_main(
-    conn: Any,
-    parent_end: Any,
-    logs: list[McapLog],
-    extra_topics: tuple[str, ...],
-    with_progress: bool,
-    compare_topic: str | None,
-    sensor_stage: Callable[[int], Pipeline] | None = None,
-) -> None:
-    """The reader process: :func:`recorded_snapshots` into ``conn`` in batches of
-    :data:`READER_BATCH_TICKS`, ``("ticks", [...], progress)`` (rows; with
-    ``sensor_stage``, ``(tick index, SensorFrame fields)`` pairs from :func:`_frames`),
-    then ``("end", reports, progress)`` or ``("error", exception, progress)``; meanwhile
-    a thread compares the replayed states the parent sends (``("states", [states of a
-    tick, ...])``, then ``("done", None)``) and the answer is ``("compared", result,
-    None)``.
-    ``parent_end``: the parent's end of the connection, inherited by the fork and closed
-    here at once (else the child would never see the parent close it)."""
-    import collections
-    import gc
-    import io
-    import pickle
-    import threading
-
-    parent_end.close()
-    gc.freeze()  # the inherited heap: not scanned (nor its pages copied) by collections here
-
-    last: list[tuple[int, int] | None] = [None]
-
-    def on_progress(done: int, total: int) -> None:
-        last[0] = (done, total)
-
-    buffer = io.BytesIO()
-    pickler = pickle.Pickler(buffer, protocol=pickle.HIGHEST_PROTOCOL)
-    send_lock = threading.Lock()
-
-    def send(message: tuple[str, Any, Any]) -> None:
-        with send_lock:
-            buffer.seek(0)
-            buffer.truncate()
-            pickler.clear_memo()
-            try:
-                pickler.dump(message)
-            except Exception as exc:  # an exception that does not pickle: its text
-                if message[0] != "error":
-                    raise
-                buffer.seek(0)
-                buffer.truncate()
-                pickler.dump(("error", AuditError(f"{type(exc).__name__}: {exc}"), None))
-            with buffer.getbuffer() as view:
-                conn.send_bytes(view)
-
-    recorded: collections.deque[list[bytes]] = collections.deque()
-    compared: list[_ComparisonResult] = []
-
-    def compare() -> None:
-        comparison = _StateComparison()
-        loads = pickle.loads
-        try:
-            while True:
-                kind, body = loads(conn.recv_bytes())
-                if kind == "done":
-                    compared.append(comparison.result())
-                    return
-                for replayed in body:
-                    comparison.tick(recorded.popleft(), replayed)
-        except (EOFError, OSError):
-            return  # the parent went away
-        except Exception as exc:  # a bug: said to the parent, which stops
-            send(("error", exc, None))
-
-    comparer = threading.Thread(target=compare, name="compare", daemon=True)
-    comparer.start()
-    batch: list[Any] = []
-    try:
-        try:
-            rows: Iterator[TickRow] = _recorded_rows(
-                logs, extra_topics, on_progress if with_progress else None
-            )
-            if compare_topic is not None:
-                rows = _keep_recorded(rows, compare_topic, recorded.append)
-            items: Iterator[Any] = rows if sensor_stage is None else _frames(rows, sensor_stage)
-            for row in items:
-                batch.append(row)
-                if len(batch) >= READER_BATCH_TICKS:
-                    send(("ticks", batch, last[0]))
-                    batch = []
-                    last[0] = None
-        except (BrokenPipeError, ConnectionResetError):
-            raise  # the parent went away: below
-        except Exception as exc:  # raised in the parent after the ticks before it
-            send(("ticks", batch, last[0]))
-            send(("error", exc, None))
+    def steps(self, ticks: Iterator[RawTick]) -> Iterator[tuple[int, int, list[Any]]]:
+        """``(tick index, tick time ns, the pipeline's records)`` per replayed tick."""
+        if self.writer is None:
+            while block := list(islice(ticks, BLOCK_TICKS)):
+                yield from self._block(block)
             return
-        send(("ticks", batch, None))
-        send(("end", [one.report for one in logs], last[0]))
-        comparer.join()
-        if compared:
-            send(("compared", compared[0], None))
-    except (BrokenPipeError, ConnectionResetError, KeyboardInterrupt):
-        pass  # the parent stopped reading (or was interrupted): nothing to say
-    finally:
-        conn.close()
+        for tick in ticks:
+            reset = self._recorded(tick)
+            if self.pipeline is None:
+                self.pipeline = self.make(tick.t_ns)
+            if reset:
+                self.pipeline.reset_counters()
+            try:
+                snapshot = tick_and_snapshot(tick)
+            except (ValueError, KeyError, TypeError) as exc:
+                raise _bad_payload(self.log, "/raw/*", exc) from None
+            yield tick.index, tick.t_ns, self.pipeline.process(*snapshot)
+
+    def _block(self, ticks: list[RawTick]) -> Iterator[tuple[int, int, list[Any]]]:
+        block = TickBlock()
+        roles: dict[Role, RoleColumns] = block.roles
+        for k, tick in enumerate(ticks):
+            block.reset.append(self._recorded(tick))
+            block.t_ns.append(tick.t_ns)
+            for topic, msg in tick.samples:
+                try:
+                    role = _ROLES.get(msg["role"]) or Role(msg["role"])
+                    cols = roles.get(role)
+                    if cols is None:
+                        counter = topic.startswith("/raw/counter/")
+                        kind = ChannelKind.COUNTER if counter else ChannelKind.CODE
+                        cols = roles[role] = RoleColumns(kind)
+                    cols.value.append(
+                        msg["travel_m"] if cols.kind is ChannelKind.COUNTER else msg["value"]
+                    )
+                    cols.t_ns.append(msg["t_ns"])
+                    cols.valid.append(msg["valid"])
+                    cols.pos.append(k)
+                except (ValueError, KeyError, TypeError) as exc:
+                    raise _bad_payload(self.log, topic, exc) from None
+        if self.pipeline is None:
+            self.pipeline = self.make(block.t_ns[0])
+            self._bulk = BulkSensorStage(self.pipeline)
+        try:
+            frames = self._bulk.frames(block)
+        except (ValueError, TypeError, OverflowError) as exc:
+            raise _bad_payload(self.log, "/raw/*", exc) from None
+        process_frame = self.pipeline.process_frame
+        for tick, frame in zip(ticks, frames, strict=True):
+            yield tick.index, tick.t_ns, process_frame(tick.index, frame)
 
 
-@dataclass
-class _ComparisonResult:
-    deviation: Deviation
-    sum_sq_position: float
-    sum_sq_heading: float
-    recorded_last: bytes | None
+_ROLES: dict[object, Role] = {r.value: r for r in Role}
 
 
-def normal_form(message: Any) -> bytes | None:
-    """A decoded JSON message's normal form: its text as :mod:`orjson` writes it
-    (compact, keys in their order, each float as the shortest text that reads back as
-    the same double, ``-0.0`` kept), so two messages have the same normal form exactly
-    when they hold the same keys in the same order and the same values of the same
-    types, bit for bit. None where there is none: a NaN or infinity (orjson writes
-    ``null`` for them, so any ``null`` is refused), an int beyond 64 bits, a type
-    orjson does not take as it is (a numpy float, a dict with other keys).
-
-    Why not posd's own JSON text: ``repr`` of 36 floats is ~20 us a state, which was
-    the largest cost of comparing a replay; orjson writes the same values in ~1.5 us
-    and reads a recorded state in ~2.5."""
-    try:
-        text: bytes = _orjson_dumps(message)
-    except TypeError:
-        return None
-    return None if b"null" in text else text
-
-
-def _recorded_normal_form(payload: bytes) -> bytes | None:
-    """:func:`normal_form` of a recorded payload's decoded value (None: orjson does not
-    read it, e.g. a NaN literal, or it has none)."""
-    try:
-        return _orjson_dumps(_orjson_loads(payload))
-    except (ValueError, TypeError):  # orjson.JSONDecodeError is a ValueError
-        return None
+# -- the comparison -----------------------------------------------------------------------
 
 
 def same_values(a: Any, b: Any) -> bool:
@@ -885,81 +433,108 @@ def same_values(a: Any, b: Any) -> bool:
     return bool(a == b)
 
 
-class _StateComparison:
-    """The replayed ``/estimate/state`` of each tick against the recorded one: the same
-    normal form (:func:`normal_form`), else the same decoded values
-    (:func:`same_values`), both bit-identical; otherwise the position and heading
-    deviation."""
+def _tick_of(payload: bytes) -> int:
+    """The ``tick`` field of a posd JSON message without decoding the rest: the digits
+    between ``"tick":`` and the next ``,``; the whole message is decoded when they are
+    not exactly an integer's digits."""
+    at = payload.find(b'"tick":')
+    if at >= 0:
+        at += 7
+        end = payload.find(b",", at)
+        digits = payload[at:end]
+        if end > at and (digits.isdigit() or (digits[:1] == b"-" and digits[1:].isdigit())):
+            return int(digits)
+    tick = loads(payload)["tick"]
+    if type(tick) is not int:
+        raise TypeError(f"tick {tick!r} is not an integer")
+    return tick
 
-    def __init__(self) -> None:
+
+def _wrap(angle: float) -> float:
+    return (angle + math.pi) % (2.0 * math.pi) - math.pi
+
+
+class _StateComparison:
+    """The replayed ``/estimate/state`` of each tick against the recorded one (see the
+    module docstring)."""
+
+    def __init__(self, log: McapLog) -> None:
+        self.log = log
         self.dev = Deviation()
         self.sum_sq_pos = self.sum_sq_head = 0.0
-        self.recorded: dict[int, bytes] = {}
+        self._recorded: dict[int, bytes] = {}
         self.recorded_last: bytes | None = None
+        self.replayed_last: bytes | None = None
 
-    def tick(self, recorded: list[bytes], replayed: Sequence[dict[str, Any] | bytes]) -> None:
-        """``recorded``: the states recorded since the previous tick; ``replayed``: the
-        states the pipeline produced for this tick (each a message, or its normal form
-        when the replay's other process made it)."""
-        for payload in recorded:
-            # the state record carries its tick index after a fixed prefix
-            self.recorded[_tick_of(payload)] = payload
-            self.recorded_last = payload
+    def recorded(self, payload: bytes) -> None:
+        try:
+            self._recorded[_tick_of(payload)] = payload
+        except (ValueError, KeyError, TypeError) as exc:
+            raise _bad_payload(self.log, STATE_TOPIC, exc) from None
+        self.recorded_last = payload
+
+    def replayed(self, tick: int, message: Any) -> bytes:
+        """Compare tick ``tick``'s replayed state; returns its bytes."""
+        mine = self.replayed_last = m.encode(message)
+        rec = self._recorded.pop(tick, None)
         dev = self.dev
-        for item in replayed:
-            mine: bytes | None
-            if isinstance(item, bytes):
-                mine = item
-                tick = _tick_of(item)
-            else:
-                mine = normal_form(item)
-                tick = item["tick"]
-            rec = self.recorded.pop(tick, None)
-            if rec is None:
-                dev.only_replayed += 1
-                continue
-            dev.ticks_compared += 1
-            if mine is not None and mine == _recorded_normal_form(rec):
-                dev.bit_identical += 1
-                continue
-            # the message (from its normal form exactly: the floats read back as they were)
-            msg: dict[str, Any] = decode(item) if isinstance(item, bytes) else item
-            old = decode(rec)
-            if same_values(old, msg):
-                dev.bit_identical += 1
-                continue
-            err = math.hypot(msg["x_m"] - old["x_m"], msg["y_m"] - old["y_m"])
-            head = abs(_wrap(msg["theta_rad"] - old["theta_rad"]))
-            self.sum_sq_pos += err * err
-            self.sum_sq_head += head * head
-            if err > dev.max_position_m:
-                dev.max_position_m = err
-                dev.max_position_tick = msg["tick"]
-            dev.max_heading_rad = max(dev.max_heading_rad, head)
+        if rec is None:
+            dev.only_replayed += 1
+            return mine
+        dev.ticks_compared += 1
+        if mine == rec:
+            dev.bit_identical += 1
+            return mine
+        new = loads(mine)
+        try:
+            old = loads(rec)
+            err = math.hypot(new["x_m"] - old["x_m"], new["y_m"] - old["y_m"])
+            head = abs(_wrap(new["theta_rad"] - old["theta_rad"]))
+        except (ValueError, KeyError, TypeError) as exc:
+            raise _bad_payload(self.log, STATE_TOPIC, exc) from None
+        if same_values(old, new):
+            dev.bit_identical += 1
+            return mine
+        self.sum_sq_pos += err * err
+        self.sum_sq_head += head * head
+        if err > dev.max_position_m:
+            dev.max_position_m = err
+            dev.max_position_tick = tick
+        dev.max_heading_rad = max(dev.max_heading_rad, head)
+        return mine
 
-    def result(self) -> _ComparisonResult:
+    def result(self) -> Deviation:
+        dev = self.dev
         # a state recorded for a tick the replay never reached (its raw topics were cut off)
-        self.dev.only_recorded = len(self.recorded)
-        return _ComparisonResult(self.dev, self.sum_sq_pos, self.sum_sq_head, self.recorded_last)
-
-
-def log_file_size(log: McapLog) -> int:
-    try:
-        return log.path.stat().st_size
-    except OSError:
-        return 0
+        dev.only_recorded = len(self._recorded)
+        if dev.ticks_compared:
+            dev.rms_position_m = math.sqrt(self.sum_sq_pos / dev.ticks_compared)
+            dev.rms_heading_rad = math.sqrt(self.sum_sq_head / dev.ticks_compared)
+        if self.recorded_last is not None and self.replayed_last is not None:
+            new = loads(self.replayed_last)
+            try:
+                old = loads(self.recorded_last)
+                dev.recorded_end = (old["x_m"], old["y_m"], old["theta_rad"])
+                dev.recorded_errors = dict(old.get("sensor_errors", {}))
+            except (ValueError, KeyError, TypeError, AttributeError) as exc:
+                raise _bad_payload(self.log, STATE_TOPIC, exc) from None
+            dev.replayed_end = (new["x_m"], new["y_m"], new["theta_rad"])
+            dev.replayed_errors = dict(new.get("sensor_errors", {}))
+            dev.end_point_m = math.hypot(new["x_m"] - old["x_m"], new["y_m"] - old["y_m"])
+        return dev
 
 
 # -- output --------------------------------------------------------------------------------
 
 
 class _ReplayWriter:
-    """The replayed log: mcap's Writer with posd's encoders (zstd chunks)."""
+    """The replayed log: mcap's Writer (zstd chunks) with posd's encoders."""
 
     def __init__(self, path: Path, source: McapLog, config: Any, config_source: str) -> None:
+        import json
+
         from mcap.writer import CompressionType, Writer
 
-        from daq.mcap_writer import chunk_appender
         from services.config import effective_document, to_toml
 
         try:
@@ -969,18 +544,11 @@ class _ReplayWriter:
         except OSError as exc:
             raise OutputError(f"--out {path}: cannot write: {exc.strerror or exc}") from None
         self.path = path
-        chunk_size = 1 << 20
-        self._writer = Writer(self._fh, compression=CompressionType.ZSTD, chunk_size=chunk_size)
+        self._writer = Writer(self._fh, compression=CompressionType.ZSTD, chunk_size=1 << 20)
         self._writer.start(profile="", library="posd replay")
-        # the daemon's one-call add_message (the same bytes as the writer's own)
-        self._add_message = chunk_appender(self._writer, chunk_size)
         self._channels: dict[str, int] = {}
         self._schemas: dict[str, int] = {}
-        self._encoders: dict[str, Any] = {}
-        self._routes: dict[str, tuple[int, Callable[[Any], bytes]]] = {}
         md = dict(source.posd_metadata())
-        import json
-
         doc = effective_document(config)
         md["config_json"] = json.dumps(doc, sort_keys=True)
         md["config_toml"] = to_toml(doc)
@@ -996,8 +564,6 @@ class _ReplayWriter:
         cid = self._channels.get(topic)
         if cid is None:
             enc = encoder_for_topic(topic)
-            if enc is None and topic == "/estimate/start":
-                enc = m.encoder_for(m.POSE_IN_FRAME)
             if enc is None:
                 raise AuditError(f"no encoder for topic {topic}")
             sid = self._schemas.get(enc.schema_name)
@@ -1006,28 +572,15 @@ class _ReplayWriter:
                     enc.schema_name, enc.schema_encoding, enc.schema_data
                 )
                 self._schemas[enc.schema_name] = sid
-            cid = self._writer.register_channel(topic, enc.message_encoding, sid)
-            self._channels[topic] = cid
-            self._encoders[topic] = enc
+            cid = self._channels[topic] = self._writer.register_channel(
+                topic, enc.message_encoding, sid
+            )
         return cid
 
     def write(self, topic: str, log_time: int, message: Any) -> None:
-        cid = self._channel(topic)
-        data = message if isinstance(message, bytes) else self._encoders[topic].encode(message)
-        self._add_message(cid, log_time, data, log_time)
+        data = message if type(message) is bytes else m.encode(message)
+        self._writer.add_message(self._channel(topic), log_time, data, log_time)
         self.messages += 1
-
-    def write_all(self, records: list[tuple[str, int, Any]]) -> None:
-        """:meth:`write` of each record (the pipeline's records of one tick)."""
-        routes = self._routes
-        add = self._add_message
-        for topic, log_time, message in records:
-            route = routes.get(topic)
-            if route is None:
-                route = routes[topic] = (self._channel(topic), self._encoders[topic].encode)
-            cid, encode = route
-            add(cid, log_time, message if type(message) is bytes else encode(message), log_time)
-        self.messages += len(records)
 
     def close(self) -> None:
         self._writer.finish()  # type: ignore[no-untyped-call]
@@ -1052,7 +605,7 @@ class Deviation:
     ticks_compared: int = 0
     bit_identical: int = 0
     """ticks whose replayed state holds the recorded one's values bit for bit (the same
-    normal form, or the same values: :class:`_StateComparison`)"""
+    bytes, or the same values: :class:`_StateComparison`)"""
     only_recorded: int = 0
     """ticks with a recorded estimate but none replayed"""
     only_replayed: int = 0
@@ -1183,8 +736,7 @@ class _Progress:
             return
         self._last = now
         frac = done / total if total else 1.0
-        width = 30
-        bar = "#" * int(width * frac) + "." * (width - int(width * frac))
+        bar = "#" * int(30 * frac) + "." * (30 - int(30 * frac))
         rate = done / max(now - self._started, 1e-9) / 1e6
         sys.stderr.write(
             f"\r{self.label} [{bar}] {100 * frac:5.1f}% {done / 1e6:.1f}/{total / 1e6:.1f} MB "
@@ -1203,150 +755,92 @@ class _Progress:
 
 
 def replay_log(
-    log_path: str | os.PathLike[str],
+    log_path: str | Path,
     *,
     config_path: str | None = None,
-    out: str | os.PathLike[str] | None = None,
+    out: str | Path | None = None,
     progress: bool = False,
-    continued: Sequence[str | os.PathLike[str]] = (),
-    reader_process: bool | None = None,
+    continued: Sequence[str | Path] = (),
 ) -> ReplayResult:
     """Replay ``log_path`` (and ``continued``: the files a rotation continued it in, in
-    order); see the module docstring. ``reader_process``: read the log in a second
-    process (None: where one can be forked; see :func:`replay_ticks`). Raises
-    :class:`AuditError` for a user mistake."""
+    order); see the module docstring. Raises :class:`AuditError` for a user mistake."""
     opened = time.perf_counter()  # the replay's time includes opening the files
     log = McapLog.open(log_path, full_pass=False)
     more = [McapLog.open(p, full_pass=False) for p in continued]
     recorded = recorded_config(log)
     for other_log in more:
-        md = other_log.posd_metadata()
-        if md.get("wall_at_start_ns") != log.posd_metadata().get("wall_at_start_ns"):
+        if other_log.posd_metadata().get("wall_at_start_ns") != log.posd_metadata().get(
+            "wall_at_start_ns"
+        ):
             raise AuditError(
                 f"{other_log.path}: not from the same run as {log.path} (another start time)"
             )
     logs = [log, *more]
     if config_path is None:
-        config = recorded
-        source = "recorded (the log's posd metadata)"
+        config, source = recorded, "recorded (the log's posd metadata)"
     else:
-        config = load_replay_config(config_path)
-        source = str(config_path)
-    out_path: Path | None = None
-    if out is not None:
-        out_path = Path(out)
-    elif config_path is not None:
+        config, source = load_replay_config(config_path), str(config_path)
+    out_path = Path(out) if out is not None else None
+    if out_path is None and config_path is not None:
         out_path = default_out(log.path)
     if out_path is not None and any(out_path.resolve() == x.path.resolve() for x in logs):
         raise OutputError(f"--out {out_path}: is an input log (not overwritten)")
     wall = wall_clock(log)
-    geometry = vehicle_geometry(config, recorded)
+    geometry = replay_geometry(config, recorded)
     code_label = "code" if any(t.startswith("/raw/code/") for t in log.topics()) else "adc"
-    recorded_start = _first_pose(log, "/estimate/start", wall)
-    same_start = config.start == recorded.start
+    recorded_start = _first_pose(log, START_TOPIC, wall)
     first_truth = _first_pose(log, "/truth/pose", wall) if config.start.from_truth else None
-    pf = config.prefilter
     used_start: list[Pose2D] = []
 
     def make_pipeline(first_t_ns: int) -> Pipeline:
-        start = config.start
-        pose = Pose2D(first_t_ns, start.x_m, start.y_m, start.theta_rad)
-        if recorded_start is not None and same_start:
-            pose = recorded_start  # exactly the pose the daemon started from
-        elif first_truth is not None:
-            pose = Pose2D(first_t_ns, first_truth.x_m, first_truth.y_m, first_truth.theta_rad)
-        used_start.append(pose)
-        return Pipeline(
-            channels=_channels(recorded),
-            code_label=code_label,
-            geometry=geometry,
-            start=pose,
-            fusion_doc=config.fusion,
-            prefilter=pf.settings(),
+        start = start_pose(config, first_t_ns, first_truth)
+        if recorded_start is not None and config.start == recorded.start:
+            start = recorded_start  # exactly the pose the daemon started from
+        used_start.append(start)
+        return build_pipeline(
+            config,
+            recorded=recorded,
+            start=start,
             wall=wall,
-            period_ns=recorded.daq.period_ns,
-            stale_after_ns=config.daq.stale_after_ns,
-            has_truth=False,  # no truth in the raw topics: /truth/pose is copied through
-            has_can=False,
-            baselines=config.daq.baselines,
-            # no output file: only /estimate/state (compared) and /diagnostics are built
-            # and the baselines are not stepped; the estimates are the same either way
+            geometry=geometry,
+            code_label=code_label,
             records=RECORDS_ALL if out_path is not None else RECORDS_STATE,
         )
 
-    writer = None
-    if out_path is not None:
-        writer = _ReplayWriter(out_path, log, config, source)
+    writer = None if out_path is None else _ReplayWriter(out_path, log, config, source)
     bar = _Progress(f"replay {log.path.name}") if progress else None
     # copied into the replayed log only: not read without one
     passthrough = tuple(t for t in PASS_THROUGH if t in log.topics() and writer is not None)
-    extra = (STATE_TOPIC, DIAGNOSTICS, *passthrough)
-    reopenings = _Reopenings(wall.offset_ns)
-    replayed_last: dict[str, Any] | None = None
-    ticks = 0
-    first_tick = 0
+    replay = _Replay(log, make_pipeline, wall, writer)
+    ticks = first_tick = 0
     first_t = last_t = None
     completed = False
-    # the recorded states stay with the tick source, which compares them; without an
-    # output file, a reader process also runs the pipeline's sensor stage
-    tick_source = _tick_source(
-        logs,
-        extra,
-        bar,
-        reader_process,
-        compare_topic=STATE_TOPIC,
-        sensor_stage=make_pipeline if writer is None else None,
-    )
-    thaw = _freeze_heap()
     try:
-        compare = tick_source.compare
-        for index, t_ns, records in _stepped(tick_source, make_pipeline, reopenings, writer):
+        recorded_ticks = raw_ticks(logs, (STATE_TOPIC, DIAGNOSTICS, *passthrough), progress=bar)
+        for index, t_ns, records in replay.steps(recorded_ticks):
             ticks += 1
             if ticks == 1:
                 first_t, first_tick = t_ns, index
                 if writer is not None:
                     start = used_start[0]
                     wall_t = start.t_ns + wall.offset_ns
-                    records.append(
-                        (
-                            "/estimate/start",
-                            wall_t,
-                            m.pose_in_frame(wall_t, "odom", start.x_m, start.y_m, start.theta_rad),
-                        )
-                    )
+                    pose = m.pose_in_frame(wall_t, "odom", start.x_m, start.y_m, start.theta_rad)
+                    records.append((START_TOPIC, wall_t, pose))
             last_t = t_ns
-            states = [msg for topic, _log_time, msg in records if topic == STATE_TOPIC]
-            if states:
-                replayed_last = states[-1]
-            compare(states)
-            if writer is not None:
-                writer.write_all(records)
-        compared = tick_source.finish()
+            for topic, log_time, message in records:
+                if topic == STATE_TOPIC:
+                    message = replay.comparison.replayed(index, message)
+                if writer is not None:
+                    writer.write(topic, log_time, message)
         completed = True
     finally:
-        tick_source.close()
-        thaw()
         if bar is not None:
             bar.finish(completed)
         if writer is not None:
             writer.close()
     wall_seconds = time.perf_counter() - opened
-    dev = compared.deviation
-    if dev.ticks_compared:
-        dev.rms_position_m = math.sqrt(compared.sum_sq_position / dev.ticks_compared)
-        dev.rms_heading_rad = math.sqrt(compared.sum_sq_heading / dev.ticks_compared)
-    if compared.recorded_last is not None and replayed_last is not None:
-        old = decode(compared.recorded_last)
-        dev.recorded_end = (old["x_m"], old["y_m"], old["theta_rad"])
-        dev.replayed_end = (replayed_last["x_m"], replayed_last["y_m"], replayed_last["theta_rad"])
-        dev.end_point_m = math.hypot(
-            replayed_last["x_m"] - old["x_m"], replayed_last["y_m"] - old["y_m"]
-        )
-        dev.recorded_errors = dict(old["sensor_errors"])
-        dev.replayed_errors = dict(replayed_last["sensor_errors"])
     span = 0.0 if first_t is None or last_t is None else (last_t - first_t) / 1e9
     span += recorded.daq.period_ns / 1e9 if ticks else 0.0
-    assert log.report is not None
     return ReplayResult(
         log=str(log.path) + (f" (+ {len(more)} continued files)" if more else ""),
         config_source=source,
@@ -1355,93 +849,9 @@ def replay_log(
         log_seconds=span,
         wall_seconds=wall_seconds,
         speedup=span / wall_seconds if wall_seconds > 0 else math.inf,
-        deviation=dev,
+        deviation=replay.comparison.result(),
         out=None if writer is None else str(writer.path),
         file_complete=all(x.report is not None and x.report.complete for x in logs),
-        continuation=(
-            "/estimate/start" in log.topics() and recorded_start is None and first_tick > 0
-        ),
+        continuation=(START_TOPIC in log.topics() and recorded_start is None and first_tick > 0),
         messages_written=0 if writer is None else writer.messages,
     )
-
-
-def _stepped(
-    source: _InlineTicks | _ProcessTicks,
-    make_pipeline: Callable[[int], Pipeline],
-    reopenings: _Reopenings,
-    writer: _ReplayWriter | None,
-) -> Iterator[tuple[int, int, list[tuple[str, int, Any]]]]:
-    """``(tick index, tick time ns, the pipeline's records)`` per replayed tick: the
-    estimate stage on the frames of a reader process that runs the sensor stage, else
-    the whole pipeline on the ticks (the recorded diagnostics, and the pass-through
-    topics, copied to ``writer``). The pipeline is made on the first tick."""
-    pipeline: Pipeline | None = None
-    if source.runs_sensor_stage:
-        for index, frame in source.frames():
-            if pipeline is None:
-                pipeline = make_pipeline(frame.t_ns)
-            yield index, frame.t_ns, pipeline.process_frame(index, frame)
-        return
-    for tick, snapshot, other in source.ticks():
-        for topic, log_time, payload in other:
-            if topic == DIAGNOSTICS:
-                diag = decode(payload)
-                reopenings.note(log_time, diag)
-                if writer is not None and diag.get("name", "") not in PIPELINE_DIAGNOSTICS:
-                    writer.write(topic, log_time, payload)
-            elif writer is not None:
-                writer.write(topic, log_time, payload)
-        if pipeline is None:
-            pipeline = make_pipeline(snapshot.t_ns)
-        if reopenings.due(snapshot.t_ns):
-            pipeline.reset_counters()
-        yield tick.index, snapshot.t_ns, pipeline.process(tick, snapshot)
-
-
-def _freeze_heap() -> Callable[[], None]:
-    """Move the objects alive now (modules, config, the pipeline's constants) out of the
-    cyclic collector's way for the replay's loop, which allocates a few dozen containers
-    per tick and so triggers a collection every few ticks; each would otherwise traverse
-    the whole heap's young and old generations again (callgrind: about 4 % of an
-    in-process replay's instructions). Returns the undo, which thaws them again; a no-op
-    pair when the caller froze the heap itself (its freeze is left alone)."""
-    import gc
-
-    if gc.get_freeze_count():
-        return lambda: None
-    gc.freeze()
-    return gc.unfreeze
-
-
-def _tick_of(payload: bytes) -> int:
-    """The ``tick`` field of a posd JSON message without decoding the rest: the digits
-    between ``"tick":`` and the next ``,`` (posd's encoders write it as an integer
-    followed by more fields); the whole message is decoded when they are not exactly
-    an integer's digits."""
-    at = payload.find(b'"tick":')
-    if at >= 0:
-        at += 7
-        end = payload.find(b",", at)
-        digits = payload[at:end]
-        if end > at and (digits.isdigit() or (digits[:1] == b"-" and digits[1:].isdigit())):
-            return int(digits)
-    return int(decode(payload)["tick"])
-
-
-def _wrap(angle: float) -> float:
-    return (angle + math.pi) % (2.0 * math.pi) - math.pi
-
-
-def _first_pose(log: McapLog, topic: str, wall: WallClock) -> Pose2D | None:
-    """The first pose on a ``foxglove.PoseInFrame`` topic (heading recovered exactly from
-    its quaternion), stamped on the monotonic clock; None if the topic has none."""
-    if topic not in log.topics():
-        return None
-    for _topic, log_time, _pt, payload in log.messages([topic]):
-        pose = decode(payload)["pose"]
-        q = pose["orientation"]
-        theta = yaw_from_planar_quaternion(q["z"], q["w"])
-        return Pose2D(
-            wall.to_monotonic_ns(log_time), pose["position"]["x"], pose["position"]["y"], theta
-        )
-    return None
