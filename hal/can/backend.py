@@ -322,8 +322,8 @@ class _MessageState:
     ts_scale_ns: float
     pending: collections.deque[_Entry]
     current: _Entry | None = None
-    gap_this_tick: bool = False
     gap_detail: str = ""
+    """the sequence gap among this tick's frames ("" if none)"""
     last_seq: int | None = None
     ts_last_raw: int | None = None
     ts_unwrapped: int = 0
@@ -412,9 +412,6 @@ class _Listener(can.Listener):
 
     def on_error(self, exc: Exception) -> None:
         self._backend._on_bus_failure(exc)
-
-    def stop(self) -> None:
-        pass
 
 
 class CanBackend(Backend):
@@ -1112,17 +1109,13 @@ class CanBackend(Backend):
             self._device_fault = self._heartbeat_fault()
             for state in self._states.values():
                 pending = state.pending
-                gap = False
-                detail = ""
+                detail = ""  # the last sequence gap among the frames taken
                 newest: _Entry | None = None
                 while pending and pending[0].t_ns <= t_ns:
                     newest = pending.popleft()
-                    if newest.gap:
-                        gap = True
-                        detail = newest.detail
+                    detail = newest.detail or detail
                 if newest is not None:
                     state.current = newest
-                state.gap_this_tick = gap
                 state.gap_detail = detail
             self._update_replay_end(t_ns)
 
@@ -1131,15 +1124,12 @@ class CanBackend(Backend):
             entry = state.current
             if entry is None:
                 return None
+            value = entry.values[signal]
             if self._device_fault:
-                return RawReading(
-                    entry.values[signal], entry.t_ns, Reason.DEVICE_ERROR, self._device_fault
-                )
-            if state.gap_this_tick:
-                return RawReading(
-                    entry.values[signal], entry.t_ns, Reason.SEQUENCE_GAP, state.gap_detail
-                )
-            return RawReading(entry.values[signal], entry.t_ns)
+                return RawReading(value, entry.t_ns, Reason.DEVICE_ERROR, self._device_fault)
+            if state.gap_detail:
+                return RawReading(value, entry.t_ns, Reason.SEQUENCE_GAP, state.gap_detail)
+            return RawReading(value, entry.t_ns)
 
     # -- daemon API ------------------------------------------------------------------
 

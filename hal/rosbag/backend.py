@@ -4,40 +4,32 @@
 Options: :class:`RosbagOptions` (a working config: ``configs/husky-rl-test1.toml``); a
 channel's ``address`` is ``TOPIC:FIELD`` and its options :class:`RosbagChannelOptions`.
 
-Channels (see :mod:`hal.rosbag.reader` for the address grammar):
+Channels (address grammar: :mod:`hal.rosbag.reader`):
 
-- A **code** channel holds a field's newest value with its age, exactly as the CAN
-  backend's code channels hold a bus signal: the value is turned into an integer code of
-  ``resolution`` field units (``code = round(value / resolution)``, the channel's ``bits``
-  and ``signed = true``: a float can be negative), and the base class applies the rails,
-  ``valid_min``/``valid_max``, ``stuck_after_s`` and ``stale_timeout_s`` as for any code.
-  Its calibration is ``resolution * unit_scale`` per code (a ``[calibration]`` table
-  replaces it). Wheel *speed* channels (a Twist split, a JointState velocity times the
-  radius) are code channels on the wheel roles in m/s; the daemon integrates them to
-  distance per tick, the backend does not (as for comma2k19's WHEEL_SPEEDS).
-- A **counter** channel (wheel roles only) takes a cumulative field, e.g. a JointState
-  wheel ``position[joint]`` in rad, and counts it: with a calibration of
-  ``wheel_radius_m`` + ``pulses_per_rev`` (the counts a wheel turn is resolved into),
-  count = round(angle / 2 pi * pulses_per_rev * gear_ratio * edges_per_pulse) modulo
-  2**bits, so the base's travel ``count * metres_per_count`` is angle * radius; with
-  ``metres_per_count`` alone the field is taken as travel in metres.
+- A **code** channel holds a field's newest value with its age, as the CAN backend holds
+  a bus signal: ``code = round(value / resolution)`` (``signed = true``: a float can be
+  negative), so the base applies rails, valid range, ``stuck_after_s`` and
+  ``stale_timeout_s`` as for any code; its calibration is ``resolution * unit_scale`` per
+  code unless a ``[calibration]`` table gives one. Wheel *speed* channels (a Twist split,
+  a JointState velocity times the radius) are code channels in m/s on the wheel roles;
+  the daemon integrates them, the backend does not.
+- A **counter** channel (wheel roles) counts a cumulative field, e.g. a JointState wheel
+  ``position[joint]`` in rad: with ``wheel_radius_m`` + ``pulses_per_rev``, count =
+  round(angle / 2 pi * pulses_per_rev * gear_ratio * edges_per_pulse) modulo 2**bits,
+  so the base's ``count * metres_per_count`` is angle * radius; with ``metres_per_count``
+  alone the field is travel in metres.
 
-Time: in **lockstep** (offline) the ticks are on the bag's header-stamp clock:
-:attr:`RosbagBackend.replay_start_ns` is the first stamp of the configured topics, each
-``read_all(t)`` first delivers every message stamped at or before ``t``, and a sample's
-``t_ns`` is its message's stamp. In the **timed** replay the bag clock runs from
-:meth:`open` at ``speed`` times the monotonic clock; a sample's ``t_ns`` is its stamp
-mapped onto the monotonic clock. Either way :meth:`RosbagBackend.log_time_ns` gives the
-bag clock at a tick (for ``[truth]`` tracks keyed on it), and :meth:`exhausted` turns True
-once the last message has been delivered.
+Time: in **lockstep** (offline) ticks are on the bag's header-stamp clock from
+:attr:`RosbagBackend.replay_start_ns`, each ``read_all(t)`` first delivers every message
+stamped at or before ``t``, and a sample's ``t_ns`` is its stamp. In the **timed** replay
+the bag clock runs from :meth:`open` at ``speed`` times the monotonic clock, and stamps
+are mapped onto it. :meth:`RosbagBackend.log_time_ns` gives the bag clock at a tick.
 
-Bad input: a missing or unreadable bag, a topic the bag lacks, a field path its type does
-not have, or a field that does not fit the channel raise
-:class:`hal.rosbag.errors.RosbagConfigError` with one line at construction or
-:meth:`open`. A message that cannot be decoded, a NaN, a joint missing from one message
-make that topic's samples 'decode_error' until its next good message; a message stamped
-before its predecessor is dropped; all are counted in :meth:`stats` (the daemon reports
-the growth of :attr:`fault_counters` every second) and never stop the replay.
+Bad input: a bag, topic or field that does not fit the config raises
+:class:`hal.rosbag.errors.RosbagConfigError` in one line at construction or :meth:`open`.
+A message that cannot be decoded, a NaN, a joint missing from one message make that
+topic's samples 'decode_error' until its next good message; a message stamped before its
+predecessor is dropped; all are counted in :meth:`stats` and never stop the replay.
 """
 
 from __future__ import annotations

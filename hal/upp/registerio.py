@@ -1,20 +1,14 @@
 """Register access for the UPP backend: a small :class:`RegisterIO` protocol and two
-implementations.
+implementations, both refusing misaligned (:class:`hal.errors.AlignmentError`) and
+out-of-window accesses. Registers are little-endian (byte-swapped on a big-endian host).
 
-- :class:`MmapRegisterIO`: a memory-mapped register window in a file: ``/dev/uioN``
-  (map N at offset ``N * page size``), a PCI ``/sys/bus/pci/devices/.../resourceN`` file,
-  or the card emulator's shared-memory file. Each access is exactly one aligned 8-, 16- or
-  32-bit load or store: the window is viewed through ``memoryview.cast`` as arrays of
-  ``B``/``H``/``I`` and one element is indexed, never a slice (a slice would be a memcpy
-  of unspecified access width, which device registers do not tolerate).
-- :class:`PortRegisterIO`: x86 port I/O through ``/dev/port`` (``pread``/``pwrite`` at
-  the port address; needs CAP_SYS_RAWIO). The kernel's ``/dev/port`` driver issues one
-  ``inb``/``outb`` per byte, so a 16/32-bit access through it is a sequence of byte
-  accesses, low address first; the UPP map keeps every data register byte-wide.
-
-Both refuse a misaligned access (:class:`hal.errors.AlignmentError`) and an access
-outside the window (:class:`hal.errors.DeviceError`), and wrap ``OSError`` with ``from``.
-Registers are little-endian; on a big-endian host the values are byte-swapped.
+- :class:`MmapRegisterIO`: a memory-mapped window of ``/dev/uioN`` (map N at ``N * page
+  size``), a PCI ``resourceN`` file or the card emulator's file. Each access is exactly one
+  aligned 8-, 16- or 32-bit load or store: one element of a ``memoryview.cast`` array,
+  never a slice (a memcpy of unspecified access width, which registers do not tolerate).
+- :class:`PortRegisterIO`: x86 port I/O through ``/dev/port`` (``pread``/``pwrite``; needs
+  CAP_SYS_RAWIO). The kernel issues one ``inb``/``outb`` per byte, so a 16/32-bit access
+  is a sequence of byte accesses; the UPP map keeps every data register byte-wide.
 """
 
 from __future__ import annotations
@@ -83,15 +77,10 @@ class _Checked:
 
 
 class MmapRegisterIO(_Checked):
-    """A shared, memory-mapped register window.
-
-    path: the file to map. offset: byte offset of the window in the file (page aligned;
-    for ``/dev/uioN`` map N use ``N * mmap.PAGESIZE``). size: window bytes; default the
-    file's size (character devices report none, so give it). min_size: refuse with
-    :class:`WindowTooSmallError` when the window is smaller than this. fd: an open
-    descriptor of ``path`` to map instead of opening it by name again (it is duplicated;
-    the caller keeps and closes its own), for a file the caller has just created.
-    """
+    """A shared, memory-mapped register window of ``size`` bytes (default: the file's size;
+    character devices report none) at the page-aligned ``offset`` of ``path``, refused as
+    :class:`WindowTooSmallError` below ``min_size``. ``fd``: an open descriptor of ``path``
+    to map (duplicated) instead of opening it by name again, for a file just created."""
 
     def __init__(
         self,
