@@ -19,7 +19,7 @@ import threading
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Any, Protocol
+from typing import TYPE_CHECKING, Any
 
 import can
 from pydantic import BaseModel, ConfigDict, Field
@@ -36,28 +36,9 @@ STATE_FAULT = 2
 
 FrameSink = Callable[[can.Message], None]
 
-
-class RawSample(Protocol):
-    """What the MCU reads each cycle (hal.virtual.simulator.RawReading has these)."""
-
-    @property
-    def index(self) -> int: ...
-    @property
-    def t_ns(self) -> int: ...
-    @property
-    def counts_left(self) -> int: ...
-    @property
-    def counts_right(self) -> int: ...
-    @property
-    def gyro_code(self) -> int: ...
-    @property
-    def accel_x_code(self) -> int: ...
-    @property
-    def accel_y_code(self) -> int: ...
-
-
-class RawSource(Protocol):
-    def sample(self) -> RawSample: ...
+if TYPE_CHECKING:  # what the MCU reads each cycle, and from what
+    from hal.virtual.simulator import RawReading as RawSample
+    from hal.virtual.simulator import VirtualRobot as RawSource
 
 
 class McuFaults(BaseModel):
