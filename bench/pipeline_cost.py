@@ -17,10 +17,8 @@ alike:
   baselines are not stepped, only ``/estimate/state`` and ``/diagnostics`` are built);
 - ``process_replay``: as ``process_no_estimators`` with ``records="state"`` (only
   ``/estimate/state`` and ``/diagnostics``), when the pipeline has that option;
-- ``encode``: every record of a tick encoded by its topic's encoder (what the MCAP
-  writer thread does before the mcap record), and beside it the generic compact-JSON
-  encoder on the same messages (the encoder before the per-schema ones), per message
-  schema too;
+- ``encode``: every record of a tick encoded with :func:`daq.messages.encode` (what the
+  MCAP writer thread does before the mcap record), per message schema too;
 - ``write``: :meth:`daq.mcap_writer.McapLogWriter.write_many` of each tick's records
   (encoding, mcap records, zstd chunks, the flush every 0.5 s) into a temporary
   directory: the writer thread's CPU per tick.
@@ -121,26 +119,22 @@ def _recording(step: Callable[[Any], Any], into: list[Any]) -> Callable[[Any], A
     return wrapped
 
 
-def _time_encode(
-    batches: list[list[Any]], encoders: dict[str, Any], per_schema: dict[str, list[int]]
-) -> list[int]:
+def _time_encode(batches: list[list[Any]], per_schema: dict[str, list[int]]) -> list[int]:
+    from daq.messages import encode
+
     clock = time.perf_counter_ns
     out = []
     for batch in batches:
         t0 = clock()
-        for topic, _t, msg in batch:
-            encoders[topic](msg)
+        for _topic, _t, msg in batch:
+            encode(msg)
         out.append(clock() - t0)
-    # per message, by schema (a second pass, so the per-tick figure has no extra clocks):
-    # each message once, in the order of the run. Not the best of several encodings of
-    # one message: /estimate/state's encoder memoises the text of the floats it has seen
-    # (daq.messages.learning_encoder), so a repeat would measure the memo, not a stream;
-    # the median over every message of a schema leaves the odd preemption out.
+    # per message, by schema (a second pass, so the per-tick figure has no extra clocks);
+    # the median over every message of a schema leaves the odd preemption out
     for batch in batches:
         for topic, _t, msg in batch:
-            enc = encoders[topic]
             t0 = clock()
-            enc(msg)
+            encode(msg)
             per_schema.setdefault(topic, []).append(clock() - t0)
     return out
 
@@ -182,8 +176,7 @@ def _schema_topic(topic: str) -> str:
 def measure(seconds: float, repeats: int) -> dict[str, Any]:
     import inspect
 
-    from daq import messages as m
-    from daq.pipeline import Pipeline, encoder_for_topic
+    from daq.pipeline import Pipeline
 
     load_start = os.getloadavg()
     cfg, params, ticks = _inputs(seconds)
@@ -194,12 +187,8 @@ def measure(seconds: float, repeats: int) -> dict[str, Any]:
     replay: list[int] = []
     state_full: list[int] = []
     enc_ns: list[int] = []
-    generic_ns: list[int] = []
     write_ns: list[int] = []
     per_schema: dict[str, list[int]] = {}
-    per_schema_generic: dict[str, list[int]] = {}
-    generic = m.JsonEncoder("generic", {})  # the compact-JSON encoder every schema had
-    generic_encode = getattr(m, "generic_encode", None) or generic.encode
     mcap_bytes = 0
     records_per_tick = 0.0
     with tempfile.TemporaryDirectory(prefix="bench-pipeline-") as tmp:
@@ -217,32 +206,15 @@ def measure(seconds: float, repeats: int) -> dict[str, Any]:
                 lean = _pipeline(cfg, params, first, records="state")
                 lean.estimators.step = _canned(results)
                 replay += _time_process(lean, ticks)
-            topics = {t for batch in batches for t, _l, _m in batch}
-            encoders = {}
-            for t in topics:
-                enc = encoder_for_topic(t)
-                assert enc is not None, t
-                encoders[t] = enc.encode
-            enc_ns += _time_encode(batches, encoders, per_schema)
-            generic_ns += _time_encode(
-                batches, {t: generic_encode for t in topics}, per_schema_generic
-            )
+            enc_ns += _time_encode(batches, per_schema)
             w, mcap_bytes = _time_write(batches, Path(tmp))
             write_ns += w
             records_per_tick = sum(len(b) for b in batches) / len(batches)
-    full_s, own_s, enc_s, gen_s = _stats(full), _stats(own), _stats(enc_ns), _stats(generic_ns)
-    schemas: dict[str, dict[str, float]] = {}
-    grouped: dict[str, tuple[list[int], list[int]]] = {}
+    full_s, own_s, enc_s = _stats(full), _stats(own), _stats(enc_ns)
+    grouped: dict[str, list[int]] = {}
     for topic, ns in per_schema.items():
-        a, b = grouped.setdefault(_schema_topic(topic), ([], []))
-        a.extend(ns)
-        b.extend(per_schema_generic[topic])
-    for key, (a, b) in sorted(grouped.items()):
-        schemas[key] = {
-            "median_us": statistics.median(a) / 1e3,
-            "generic_median_us": statistics.median(b) / 1e3,
-            "ratio": statistics.median(b) / statistics.median(a),
-        }
+        grouped.setdefault(_schema_topic(topic), []).extend(ns)
+    schemas = {k: {"median_us": statistics.median(v) / 1e3} for k, v in sorted(grouped.items())}
     result: dict[str, Any] = {
         "seconds": seconds,
         "ticks": len(ticks),
@@ -254,8 +226,6 @@ def measure(seconds: float, repeats: int) -> dict[str, Any]:
         "process_state": _stats(state_full) if state_full else None,
         "estimators_share_median_us": full_s["median_us"] - own_s["median_us"],
         "encode": enc_s,
-        "encode_generic": gen_s,
-        "encode_ratio_median": gen_s["median_us"] / enc_s["median_us"],
         "encode_per_schema": schemas,
         "write": _stats(write_ns),
         "mcap_bytes_per_s": mcap_bytes / seconds,
@@ -294,17 +264,12 @@ def main(argv: list[str] | None = None) -> int:
         lines.append(line("  records='state'", r["process_replay"]))
         lines.insert(2, line("  records='state'", r["process_state"]))
     lines += [
-        line("encode (per-schema)", r["encode"]),
-        line("encode (generic JSON)", r["encode_generic"]),
-        f"  {'':<26} encode speed-up {r['encode_ratio_median']:.2f}x (generic / per-schema)",
+        line("encode (msgspec)", r["encode"]),
         line("write_many (thread CPU)", r["write"]),
-        "  per message (median over the run's messages in order, us, per-schema vs generic):",
+        "  encode per message (median over the run's messages in order, us):",
     ]
     for key, s in r["encode_per_schema"].items():
-        lines.append(
-            f"    {key:<28} {s['median_us']:6.2f} vs {s['generic_median_us']:6.2f} "
-            f"({s['ratio']:.2f}x)"
-        )
+        lines.append(f"    {key:<28} {s['median_us']:6.2f}")
     verdict = "PASS" if r["meets_target"] else "MISS"
     lines.append(
         f"  pipeline's own cost {own['median_us']:.1f} us median "

@@ -166,6 +166,34 @@ class _OpenFile:
     """(st_dev, st_ino) of the open file, from ``os.fstat`` at open"""
 
 
+class _CountingStream:
+    """An open file as mcap's Writer and the rotation check see it: its position is
+    counted, not asked of the OS (``tell`` of a file is a system call, made once per
+    chunk by mcap and once per batch by the rotation check, that gives up the GIL)."""
+
+    __slots__ = ("_position", "_raw")
+
+    def __init__(self, raw: Any) -> None:
+        self._raw = raw
+        self._position = 0
+
+    def write(self, data: bytes) -> int:
+        self._position += len(data)
+        return int(self._raw.write(data))
+
+    def tell(self) -> int:
+        return self._position
+
+    def flush(self) -> None:
+        self._raw.flush()
+
+    def fileno(self) -> int:
+        return int(self._raw.fileno())
+
+    def close(self) -> None:
+        self._raw.close()
+
+
 def chunk_appender(writer: Writer, chunk_size: int) -> Callable[[int, int, bytes, int], None]:
     """``writer.add_message`` (kept for callers of the former fast path)."""
     return writer.add_message
@@ -284,7 +312,7 @@ class McapLogWriter:
             self._seq += 1
             path = self.out_dir / f"{self.prefix}-{start}-{self._seq:03d}.mcap"
             try:
-                stream = create_exclusive(path)  # owned by _OpenFile; never overwrite
+                stream = _CountingStream(create_exclusive(path))  # never overwrites
                 break
             except FileExistsError:
                 continue
@@ -342,45 +370,74 @@ class McapLogWriter:
     ) -> bool:
         """Encode and write one message; True if written. An encoding error or an I/O
         error is counted (and the file closed on I/O errors) instead of raised."""
-        if self._file is None and time.monotonic() < self._retry_at:
-            self.stats.messages_lost += 1
-            return False
-        if self._file is None or self._rotation_due(self._file):
-            try:
-                self._rotate_or_open()
-            except OSError as exc:
-                self._io_failed(exc)
-                self.stats.messages_lost += 1
-                return False
-        return self._write_one(
-            topic,
-            log_time_ns,
-            message,
-            self.publish_clock() if publish_time_ns is None else publish_time_ns,
-        )
+        return self.write_many([(topic, log_time_ns, message)], publish_time_ns) == 1
 
-    def write_many(self, records: Iterable[Record]) -> int:
+    def write_many(self, records: Iterable[Record], publish_time_ns: int | None = None) -> int:
         """Write a batch (one tick's records): one rotation check and one publish_time
         for the batch, so the per-message cost is encoding and the mcap record. After an
         I/O error (disk full, directory gone) a new file is tried every
-        ``retry_interval_s``; what arrives meanwhile is counted as lost."""
+        ``retry_interval_s``; what arrives meanwhile is counted as lost. Returns the
+        number of messages written."""
+        records = records if isinstance(records, list) else list(records)
+        stats = self.stats
         if self._file is None and time.monotonic() < self._retry_at:
-            records = list(records)
-            self.stats.messages_lost += len(records)
+            stats.messages_lost += len(records)
             return 0
         if self._file is None or self._rotation_due(self._file):
             try:
                 self._rotate_or_open()
             except OSError as exc:
                 self._io_failed(exc)
-                records = list(records)
-                self.stats.messages_lost += len(records)
+                stats.messages_lost += len(records)
                 return 0
-        publish = self.publish_clock()
-        written = 0
-        for topic, log_time_ns, message in records:
-            written += self._write_one(topic, log_time_ns, message, publish)
-        return written
+        opened = self._file
+        if opened is None:  # pragma: no cover - the rotation found it removed, no new file
+            stats.messages_lost += len(records)
+            return 0
+        publish = self.publish_clock() if publish_time_ns is None else publish_time_ns
+        add = opened.writer.add_message
+        channels = self._channels
+        done: list[tuple[str, int, bytes, int]] = []
+        size = 0
+        for k, (topic, log_time_ns, message) in enumerate(records):
+            channel = channels.get(topic) or self._resolve(topic)
+            if type(message) is bytes:
+                data = message
+            else:
+                try:
+                    data = channel.encoder.encode(message)
+                except (ValueError, TypeError) as exc:
+                    stats.encode_errors += 1
+                    stats.last_error = f"cannot encode a message on {topic}: {exc}"
+                    log.warning(stats.last_error)
+                    continue
+            try:
+                add(channel.channel_id, log_time_ns, data, publish)
+            except OSError as exc:
+                self._io_failed(exc)
+                stats.messages_lost += len(records) - k
+                break
+            done.append((topic, log_time_ns, data, publish))
+            size += len(data)
+        stats.messages_written += len(done)
+        if self._file is opened:
+            self._keep_unverified(done, size)
+        return len(done)
+
+    def _resolve(self, topic: str) -> _Channel:
+        encoder = self.encoder_for_topic(topic) if self.encoder_for_topic else None
+        if encoder is None:
+            raise UnknownTopicError(topic)
+        self.add_channel(topic, encoder)
+        return self._channels[topic]
+
+    def _keep_unverified(self, done: list[tuple[str, int, bytes, int]], size: int) -> None:
+        if self._unverified_complete:
+            self._unverified += done
+            self._unverified_bytes += size
+            if self._unverified_bytes > _REWRITE_LIMIT_BYTES:
+                self._forget_unverified()
+                self._unverified_complete = False
 
     def _rotate_or_open(self) -> None:
         if self._file is not None:
@@ -396,45 +453,6 @@ class McapLogWriter:
             self.rotate_seconds is not None
             and time.monotonic() - opened.opened_monotonic >= self.rotate_seconds
         )
-
-    def _write_one(self, topic: str, log_time_ns: int, message: Any, publish_ns: int) -> bool:
-        channel = self._channels.get(topic)
-        if channel is None:
-            encoder = self.encoder_for_topic(topic) if self.encoder_for_topic else None
-            if encoder is None:
-                raise UnknownTopicError(topic)
-            self.add_channel(topic, encoder)
-            channel = self._channels[topic]
-        if isinstance(message, bytes | bytearray | memoryview):
-            data = bytes(message)
-        else:
-            try:
-                data = channel.encoder.encode(message)
-            except (ValueError, TypeError) as exc:
-                self.stats.encode_errors += 1
-                self.stats.last_error = f"cannot encode a message on {topic}: {exc}"
-                log.warning(self.stats.last_error)
-                return False
-        opened = self._file
-        if opened is None:  # a failed write earlier in this batch closed the file
-            self.stats.messages_lost += 1
-            return False
-        try:
-            if channel.channel_id == 0:  # pragma: no cover - registered at open
-                self._register(opened, channel)
-            opened.writer.add_message(channel.channel_id, log_time_ns, data, publish_ns)
-        except OSError as exc:
-            self._io_failed(exc)
-            self.stats.messages_lost += 1
-            return False
-        self.stats.messages_written += 1
-        if self._unverified_complete:
-            self._unverified.append((topic, log_time_ns, data, publish_ns))
-            self._unverified_bytes += len(data)
-            if self._unverified_bytes > _REWRITE_LIMIT_BYTES:
-                self._forget_unverified()
-                self._unverified_complete = False
-        return True
 
     def _forget_unverified(self) -> None:
         self._unverified = []
@@ -518,11 +536,17 @@ class McapLogWriter:
             self._io_failed(exc)
             self.stats.messages_lost += len(pending)
             return
-        rewritten = 0
-        for topic, log_time_ns, data, publish_ns in pending:
-            rewritten += self._write_one(topic, log_time_ns, data, publish_ns)
-        self.stats.messages_written -= rewritten
-        self.stats.messages_rewritten += rewritten
+        opened = self._file
+        try:
+            for topic, log_time_ns, data, publish_ns in pending:
+                channel_id = self._channels[topic].channel_id
+                opened.writer.add_message(channel_id, log_time_ns, data, publish_ns)
+        except OSError as exc:
+            self._io_failed(exc)
+            self.stats.messages_lost += len(pending)
+            return
+        self.stats.messages_rewritten += len(pending)
+        self._keep_unverified(pending, sum(len(r[2]) for r in pending))
 
     def flush(self) -> None:
         """Close the chunk in progress and push everything to the OS (and disk if fsync)."""
@@ -627,7 +651,10 @@ class BackgroundLogWriter:
 
     :meth:`submit` never blocks: when the queue is full the batch is dropped, counted in
     :attr:`queue_stats` and logged (once per burst), so an MCAP flush or a slow disk can
-    never delay a tick. The thread flushes at least every ``writer.flush_interval_s``.
+    never delay a tick. The thread wakes every ``interval_s`` (sooner when the queue is
+    half full or a flush is due) and writes every batch queued by then: a burst of a few
+    ticks costs less CPU than a wake-up per tick (fewer thread switches, warm caches). It
+    flushes at least every ``writer.flush_interval_s``.
 
     on_error: called on the writer thread with a message when a write fails (the daemon
         forwards it to ``/diagnostics``).
@@ -642,10 +669,13 @@ class BackgroundLogWriter:
         max_batches: int = 1000,
         on_error: Callable[[str], None] | None = None,
         name: str = "posd-mcap",
+        interval_s: float = 0.05,
     ) -> None:
         self.writer = writer
+        self.interval_s = interval_s
         self.queue_stats = QueueStats()
         self._queue: queue.Queue[Any] = queue.Queue(maxsize=max_batches)
+        self._wake = threading.Event()
         self._on_error = on_error
         self._thread = threading.Thread(target=self._run, name=name, daemon=True)
         self._dropping = False
@@ -665,7 +695,8 @@ class BackgroundLogWriter:
         """Queue a batch of records for writing; False (and counted) if the queue is full.
         ``block``: wait for room instead (offline runs, where no deadline is at stake)."""
         try:
-            if block:
+            if block and self._queue.full():
+                self._wake.set()
                 self._queue.put(batch)
             else:
                 self._queue.put_nowait(batch)
@@ -683,6 +714,8 @@ class BackgroundLogWriter:
         depth = self._queue.qsize()
         if depth > self.queue_stats.max_depth:
             self.queue_stats.max_depth = depth
+        if depth >= self._queue.maxsize // 2:
+            self._wake.set()
         if self._dropping and depth < self._queue.maxsize // 2:
             self._dropping = False
             log.warning(
@@ -693,30 +726,29 @@ class BackgroundLogWriter:
 
     def _run(self) -> None:
         writer = self.writer
-        timeout = max(0.01, writer.flush_interval_s / 2.0)
         try:
-            while True:
-                try:
-                    batch = self._queue.get(timeout=timeout)
-                except queue.Empty:
-                    writer.maybe_flush()
-                    continue
-                if batch is self._STOP:
-                    break
+            stop = False
+            while not stop:
+                due = writer.flush_interval_s - writer.seconds_since_flush()
+                self._wake.wait(max(0.0, min(self.interval_s, due)))
+                self._wake.clear()
                 started = time.thread_time_ns()
-                writer.write_many(batch)
+                written = 0
+                while True:
+                    try:
+                        batch = self._queue.get_nowait()
+                    except queue.Empty:
+                        break
+                    if batch is self._STOP:
+                        stop = True  # and write whatever was queued with it
+                    else:
+                        writer.write_many(batch)
+                        written += 1
                 writer.maybe_flush()
-                self.queue_stats.write_ns += time.thread_time_ns() - started
-                self.queue_stats.batches_written += 1
+                if written:
+                    self.queue_stats.write_ns += time.thread_time_ns() - started
+                    self.queue_stats.batches_written += written
                 self._report_errors()
-            # drain whatever was queued before stop
-            while True:
-                try:
-                    batch = self._queue.get_nowait()
-                except queue.Empty:
-                    break
-                if batch is not self._STOP:
-                    writer.write_many(batch)
             writer.close()
             self._report_errors()
         except BaseException as exc:  # pragma: no cover - reported by stop()
@@ -756,8 +788,10 @@ class BackgroundLogWriter:
         """Write everything queued, finish the file cleanly and join the thread."""
         if self._thread.is_alive():
             while True:
+                self._wake.set()
                 try:
                     self._queue.put(self._STOP, timeout=0.1)
+                    self._wake.set()
                     break
                 except queue.Full:
                     if not self._thread.is_alive():
