@@ -474,3 +474,22 @@ def test_the_state_comparison_falls_back_to_the_values(daemon_log: Path) -> None
         dev = comparison.result()
         assert dev.ticks_compared == 1
         assert dev.bit_identical == int(identical), recorded
+
+
+def test_a_drive_with_bus_wheel_speeds_replays_bit_identically(tmp_path: Path) -> None:
+    """The comma2k19 drive (10 s lockstep): wheel speeds from the bus, integrated over
+    each tick from frame to frame, and a start from the [truth] file."""
+    import uuid
+
+    from bench import real, real_daemon
+
+    drive = real.DRIVES_DIR / "comma2k19" / real.DRIVE_FILE
+    spec = real.load_drive(drive)
+    config = real.config_path(drive, spec)
+    truth = load_config(config, environ={}).truth
+    if truth is None or not ((real.ROOT / truth.file).is_file() or Path(truth.file).is_file()):
+        pytest.skip("comma2k19 data not found")
+    env = {**spec.run.environment, "POSD_HAL__OPTIONS__CHANNEL": f"c2k-{uuid.uuid4().hex[:8]}"}
+    _summary, path = real_daemon.run_daemon(tmp_path, config=config, duration_s=10.0, environ=env)
+    res = replay_log(path)
+    assert res.identical and res.ticks >= 995, res.text()
