@@ -497,9 +497,7 @@ class McapLogWriter:
         pending = self._unverified if links == 0 else []
         complete = self._unverified_complete
         self._forget_unverified()
-        self._file = None
-        for channel in self._channels.values():
-            channel.channel_id = 0
+        self._drop_file()
         with contextlib.suppress(ValueError):
             self.files.remove(opened.path)
         self.stats.files_lost += 1
@@ -516,14 +514,9 @@ class McapLogWriter:
         else:
             fate = "it still has a name elsewhere and is finished there"
             try:
-                opened.writer.finish()  # type: ignore[no-untyped-call]
-                opened.stream.flush()
-                self.stats.bytes_written += opened.stream.tell()
+                self._finish(opened)
             except (OSError, ValueError) as exc:
                 fate += f" (finishing it failed: {exc})"
-            finally:
-                with contextlib.suppress(OSError, ValueError):
-                    opened.stream.close()
         self.stats.last_error = (
             f"MCAP file {opened.path} was {what} while open ({fate}); "
             f"starting a new file in {self.out_dir}"
@@ -575,22 +568,31 @@ class McapLogWriter:
     def seconds_since_flush(self) -> float:
         return time.monotonic() - self._last_flush
 
-    def _finish_current(self) -> None:
-        opened = self._file
-        if opened is None:
-            return
-        self._file = None
+    def _drop_file(self) -> _OpenFile | None:
+        """Forget the open file (the caller finishes or closes it); the channels are
+        registered again in the next one."""
+        opened, self._file = self._file, None
         for channel in self._channels.values():
             channel.channel_id = 0
+        return opened
+
+    def _finish(self, opened: _OpenFile) -> None:
+        """Summary section, indexes and footer, then close."""
         try:
             opened.writer.finish()  # type: ignore[no-untyped-call]
             opened.stream.flush()
             if self.fsync:
                 os.fsync(opened.stream.fileno())
             self.stats.bytes_written += opened.stream.tell()
-            self.stats.current_file_bytes = 0
         finally:
-            opened.stream.close()
+            with contextlib.suppress(OSError, ValueError):
+                opened.stream.close()
+
+    def _finish_current(self) -> None:
+        opened = self._drop_file()
+        if opened is not None:
+            self._finish(opened)
+            self.stats.current_file_bytes = 0
 
     def _io_failed(self, exc: OSError) -> None:
         """Count the error and drop the broken file; the next write opens a new one."""
@@ -602,10 +604,7 @@ class McapLogWriter:
             f"retrying in {self.retry_interval_s:g} s"
         )
         log.error(self.stats.last_error)
-        opened = self._file
-        self._file = None
-        for channel in self._channels.values():
-            channel.channel_id = 0
+        opened = self._drop_file()
         if opened is not None:
             with contextlib.suppress(OSError):
                 opened.stream.close()

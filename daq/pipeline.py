@@ -217,7 +217,6 @@ class Pipeline:
             geometry, fusion_doc, start, baselines=baselines and self._all_records
         )
         self.stats = PipelineStats()
-        self.status_sources: set[str] = set()
         rate = 1e9 / period_ns
         self.prefilters: dict[Role, ButterworthPrefilter] = {}
         if prefilter.enabled:
@@ -232,8 +231,6 @@ class Pipeline:
                 self.prefilters[Role.STEERING] = ButterworthPrefilter(
                     prefilter.steering_order, prefilter.steering_cutoff_hz, rate
                 )
-        self._raw_topics = {role: raw_topic(c, code_label) for role, c in self.channels.items()}
-        self._sensor_topics = {role: f"/sensor/{role.value}" for role in self.channels}
         self._baseline_topics = {
             name: f"/baseline/{name}/pose" for name in self.estimators.baselines
         }
@@ -255,34 +252,6 @@ class Pipeline:
         self._pending_diagnostics: list[Record] = []
 
     # -- topics ----------------------------------------------------------------------
-
-    def topics(self) -> dict[str, Encoder]:
-        """Every topic this pipeline can write, with its encoder (registered up front, so
-        each file lists every channel even before its first message)."""
-        names = ["/estimate/state", "/diagnostics"]
-        if self._all_records:
-            names = [
-                *self._raw_topics.values(),
-                *(["/raw/can"] if self.has_can else []),
-                *self._sensor_topics.values(),
-                "/estimate/pose",
-                "/estimate/start",
-                "/tf",
-                "/estimate/state",
-                *self._baseline_topics.values(),
-                "/diagnostics",
-                "/daq/timing",
-                *(["/truth/pose"] if self.has_truth else []),
-            ]
-        topics = {}
-        for name in names:
-            enc = encoder_for_topic(name)
-            assert enc is not None, name
-            topics[name] = enc
-        return topics
-
-    def status_topic(self, source: str) -> str:
-        return f"/fusion/status/{source}"
 
     @property
     def first_fused_tick(self) -> int | None:
@@ -362,23 +331,11 @@ class Pipeline:
             self._slots[role] = slot
         return slot
 
-    def sensor_frame(self, tick: Tick, snapshot: Snapshot) -> tuple[SensorFrame, list[Record]]:
-        """The sensor stage of :meth:`process` alone: the tick's samples checked,
-        converted and prefiltered into the :class:`SensorFrame` the estimators step
-        on, with the records of that stage (raw and ``/sensor/*`` messages, fault
-        episodes). With :meth:`process_frame` on another pipeline built alike, the two
-        stages of one tick can run in two processes (``posd replay``); together they
-        give exactly what :meth:`process` gives, but for ``/daq/timing`` and the truth
-        (``/truth/pose`` and the truth stats), which only :meth:`process` handles."""
-        records: list[Record] = []
-        t_ns = snapshot.t_ns
-        frame = self._sensor_stage(tick.index, snapshot, t_ns, t_ns + self.wall_offset_ns, records)
-        return frame, records
-
     def process_frame(self, index: int, frame: SensorFrame) -> list[Record]:
         """The estimate stage of :meth:`process` alone, for tick ``index``: ``frame``
-        (from :meth:`sensor_frame`) through the estimators into the estimate records,
-        with any diagnostics queued since the last tick. No truth, no ``/daq/timing``."""
+        (from the sensor stage run in bulk, :mod:`daq.bulk`) through the estimators into
+        the estimate records, with any diagnostics queued since the last tick. No truth,
+        no ``/daq/timing``."""
         records: list[Record] = self._pending_diagnostics
         self._pending_diagnostics = []
         self.stats.ticks += 1
@@ -682,8 +639,7 @@ class Pipeline:
             source = status.source
             topic = self._status_topics.get(source)
             if topic is None:
-                self.status_sources.add(source)
-                topic = self._status_topics[source] = self.status_topic(source)
+                topic = self._status_topics[source] = f"/fusion/status/{source}"
             if full:
                 message: m.FusionStatusMessage = {
                     "t_ns": status.t_ns,

@@ -103,17 +103,19 @@ def test_state_records_mode_gives_the_same_estimates_stats_and_diagnostics() -> 
     lean = _pipeline(cfg, params, first, records=RECORDS_STATE)
     full.stale_after_ns = lean.stale_after_ns = 50_000_000
     kept = ("/estimate/state", "/diagnostics")
+    topics: tuple[set[str], set[str]] = (set(), set())
     for tick, snapshot in ticks:
         a = full.process(tick, snapshot, TickTiming(late_total=1))
         b = lean.process(tick, snapshot, TickTiming(late_total=1))
         assert [(t, lt, m.encode(msg)) for t, lt, msg in a if t in kept] == [
             (t, lt, m.encode(msg)) for t, lt, msg in b
         ]
+        topics[0].update(t for t, _lt, _m in a)
+        topics[1].update(t for t, _lt, _m in b)
     assert full.stats == lean.stats
     assert full.estimators.baselines and not lean.estimators.baselines  # not stepped
     assert full.stats.sensor_faults >= 2 and full.stats.diagnostics > 0
-    assert set(lean.topics()) == set(kept)
-    assert set(full.topics()) > set(kept)
+    assert topics[1] == set(kept) and topics[0] > set(kept)
 
 
 def test_records_mode_is_checked() -> None:
