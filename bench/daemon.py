@@ -14,9 +14,10 @@ process for ``--seconds`` of real time and reports what it measured:
 - MCAP bytes per second of run;
 - the per-tick cost split from ``/daq/timing`` (HAL read and pipeline, medians).
 
-Targets (issue 4): lateness p99 <= 2 ms, max <= 10 ms, no missed tick in a 10-minute run,
-CPU <= 10 % of one core. The machine is shared; the figures are printed as measured,
-with the load average at start and end.
+Targets: lateness p99 <= 2 ms, max <= 10 ms, no missed tick in a 10-minute run (issue 4);
+CPU <= 4 % of one core and the MCAP writer thread <= 60 us of CPU per tick (issue 14).
+The machine is shared; the figures are printed as measured, with the load average at
+start and end.
 """
 
 from __future__ import annotations
@@ -31,7 +32,13 @@ import time
 from pathlib import Path
 from typing import Any
 
-TARGETS = {"lateness_p99_ms": 2.0, "lateness_max_ms": 10.0, "missed": 0, "cpu_percent": 10.0}
+TARGETS = {
+    "lateness_p99_ms": 2.0,
+    "lateness_max_ms": 10.0,
+    "missed": 0,
+    "cpu_percent": 4.0,
+    "writer_cpu_us_per_tick": 60.0,
+}
 
 
 def _timing_medians(files: list[str]) -> dict[str, float]:
@@ -101,12 +108,7 @@ def run(
     }
     result.update(_timing_medians(summary.files))
     result["targets"] = TARGETS
-    result["meets"] = {
-        "lateness_p99_ms": result["lateness_p99_ms"] <= TARGETS["lateness_p99_ms"],
-        "lateness_max_ms": result["lateness_max_ms"] <= TARGETS["lateness_max_ms"],
-        "missed": result["missed"] <= TARGETS["missed"],
-        "cpu_percent": result["cpu_percent"] <= TARGETS["cpu_percent"],
-    }
+    result["meets"] = {key: result[key] <= target for key, target in TARGETS.items()}
     return result
 
 
@@ -138,7 +140,7 @@ def main(argv: list[str] | None = None) -> int:
         f"(targets p99 <= 2, max <= 10)",
         f"  missed    {result['missed']} slots, late {result['late']} "
         f"(> {result['late_tolerance_ms']:g} ms), overruns {result['overruns']}",
-        f"  CPU       {result['cpu_percent']:.1f} % of one core (target <= 10)",
+        f"  CPU       {result['cpu_percent']:.1f} % of one core (target <= 4)",
         f"  MCAP      {result['mcap_bytes_per_s'] / 1e3:.1f} kB/s, "
         f"{result['messages_dropped']} messages dropped",
     ]
@@ -147,7 +149,7 @@ def main(argv: list[str] | None = None) -> int:
             f"  per tick  HAL read {result['hal_read_us_median']:.0f} us, pipeline "
             f"{result['process_us_median']:.0f} us (medians; pipeline p99 "
             f"{result['process_us_p99']:.0f} us), MCAP writer thread "
-            f"{result['writer_cpu_us_per_tick']:.0f} us CPU (mean)"
+            f"{result['writer_cpu_us_per_tick']:.0f} us CPU (mean; target <= 60)"
         )
     lines.append(
         "  meets     "
