@@ -278,7 +278,8 @@ def _one_line(exc: BaseException) -> str:
 
 def scan_log(task: LogTask, config: str | None = None) -> dict[str, Any]:
     """One row for ``task`` (a Dask task). A log that cannot be read or audited is a row
-    with ``error`` (``error_kind = "log"``); only a bug in this function raises."""
+    with ``error`` (``error_kind = "log"``), a replay that fails one with ``replay_error``;
+    it raises only if the worker itself fails (Dask retries it then)."""
     from services.audit.errors import AuditError
     from services.audit.inspect import inspect_log
 
@@ -293,19 +294,18 @@ def scan_log(task: LogTask, config: str | None = None) -> dict[str, Any]:
         "ok": False,
     }
     reports = []
+    error = None
     try:
         for path in task.files:
             reports.append(inspect_log(path))
     except AuditError as exc:
-        row.update(error=_one_line(exc), error_kind=ERROR_LOG, integrity="unreadable")
-    except (OSError, ValueError, KeyError, TypeError, AttributeError, IndexError) as exc:
-        row.update(
-            error=f"{task.files[len(reports)]}: unexpected {type(exc).__name__}: {_one_line(exc)}",
-            error_kind=ERROR_LOG,
-            integrity="unreadable",
-        )
+        error = _one_line(exc)
+    except Exception as exc:  # a file no check foresaw (or a bug): still a row
+        error = f"{task.files[len(reports)]}: unexpected {type(exc).__name__}: {_one_line(exc)}"
     if reports:
         _fill_from_reports(row, task, reports)
+    if error is not None:  # what the files before it held stays in the row
+        row.update(error=error, error_kind=ERROR_LOG, integrity="unreadable", ok=False)
     if config is not None and row.get("error") is None:
         _fill_from_replay(row, task, config)
     row["scan_seconds"] = time.perf_counter() - started
@@ -382,7 +382,7 @@ def _fill_from_replay(row: dict[str, Any], task: LogTask, config: str) -> None:
         except AuditError as exc:
             row["replay_error"] = _one_line(exc)
             return
-        except (OSError, ValueError, KeyError, TypeError, AttributeError, IndexError) as exc:
+        except Exception as exc:  # the row keeps what inspect found
             row["replay_error"] = f"unexpected {type(exc).__name__}: {_one_line(exc)}"
             return
     d = result.deviation
