@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import math
+import typing
 from typing import Any
 
 import jsonschema
@@ -67,3 +68,31 @@ def test_every_record_of_a_pipeline_run_validates_against_its_schema() -> None:
             count += 1
     assert count > 300 * 15
     assert {t.split("/")[1] for t in validators} >= {"raw", "sensor", "estimate", "baseline"}
+
+
+def test_schemas_come_from_the_classes_and_foxglove_files() -> None:
+    from importlib import resources
+
+    for cls in m.POSD_MESSAGES:
+        schema = m.encoder_for(cls.schema_name).schema
+        assert schema["title"] == cls.schema_name
+        assert set(schema["properties"]) == set(cls.__annotations__)
+        hints = typing.get_type_hints(cls, include_extras=True)
+        optional = {k for k, t in hints.items() if typing.get_origin(t) is typing.NotRequired}
+        assert set(schema["required"]) == set(hints) - optional
+        with pytest.raises(jsonschema.ValidationError):  # unknown fields are refused
+            jsonschema.validate({"unknown": 1}, schema)
+    for name, file in (
+        (m.POSE_IN_FRAME, "PoseInFrame.json"),
+        (m.FRAME_TRANSFORM, "FrameTransform.json"),
+        (m.LOG, "Log.json"),
+    ):
+        text = resources.files("daq.schemas").joinpath(file).read_text()
+        assert m.encoder_for(name).schema == json.loads(text)  # verbatim
+
+
+def test_poses_of_non_finite_numbers_are_zero_not_null() -> None:
+    doc = json.loads(m.encode(m.pose_in_frame(10**18, "odom", math.nan, math.inf, math.nan)))
+    jsonschema.validate(doc, m.encoder_for(m.POSE_IN_FRAME).schema)
+    assert doc["pose"]["position"] == {"x": 0.0, "y": 0.0, "z": 0.0}
+    assert doc["pose"]["orientation"] == {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0}
