@@ -1,5 +1,5 @@
 """The audit tools' parts, in process, on a log the daemon writes here (offline mode):
-the chunk scan against mcap's own reader, on whole and truncated files; the raw-topic
+the reader against mcap's own, on whole and truncated files; the raw-topic
 reader; the replay's comparison and its counter resets; the exact start heading; the CSV
 flattening."""
 
@@ -20,7 +20,7 @@ from hal.types import ChannelKind, Reason, Role, Sample
 from services.audit.errors import AuditError, NotMcapError
 from services.audit.export import EXTRA_COLUMN, _CsvTopic
 from services.audit.inspect import inspect_log, sigma_key
-from services.audit.mcap_read import McapLog, ReadReport, decode
+from services.audit.mcap_read import McapLog
 from services.audit.replay import (
     _tick_of,
     raw_ticks,
@@ -49,7 +49,7 @@ def daemon_log(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return path
 
 
-def test_chunk_scan_matches_the_mcap_reader(daemon_log: Path) -> None:
+def test_the_reader_matches_the_mcap_reader(daemon_log: Path) -> None:
     back = read_tolerant(daemon_log)
     log = McapLog.open(daemon_log)
     got = list(log.messages())
@@ -320,60 +320,24 @@ def test_faults_and_kinds_of_rebuilt_samples(tmp_path: Path) -> None:
     assert repr(fault) == repr(expected)
 
 
-@pytest.mark.parametrize(
-    "payload",
-    [
-        b'{"a": 1, "b": [1.5, null, true], "c": "\\u00e9"}',
-        b'  {"a": 1}',
-        b'{"a": 1}  ',
-        b'\xef\xbb\xbf{"a": 1}',
-        '{"a": "é"}'.encode("utf-16"),
-        '{"a": 2}'.encode("utf-16-le"),
-        b"[1, 2]",
-        b"7",
-        b'{"a": 1} {"b": 2}',
-        b'{"a": ',
-        b"{",
-        b"",
-        b'{"a": "\xff"}',
-        b'{"a": NaN, "b": -Infinity}',
-    ],
-)
-def test_decode_is_json_loads(payload: bytes) -> None:
-    def outcome(fn):  # type: ignore[no-untyped-def]
-        try:
-            return ("value", repr(fn(payload)))
-        except Exception as exc:
-            return (type(exc).__name__, str(exc))
-
-    assert outcome(decode) == outcome(json.loads)
-
-
 def test_a_record_running_past_its_chunk_is_reported(tmp_path: Path) -> None:
-    import struct
+    from tests.test_hostile_files import build, channel, chunk, header, message
 
-    log = McapLog(tmp_path / "none.mcap")
-    report = ReadReport(str(log.path), 0)
-
-    def message(channel: int, payload: bytes) -> bytes:
-        body = struct.pack("<HIQQ", channel, 0, 11, 12) + payload
-        return struct.pack("<BQ", 0x05, len(body)) + body
-
-    good = message(1, b"{}") + message(2, b"[]")
-    out = log._scan_chunk(good + message(1, b"xyz")[:-1], {1: "/a"}, lambda ch: None, report)
-    assert out == [("/a", 11, 12, b"{}")]
-    assert report.error == f"record at chunk offset {len(good)} runs past its chunk"
-    assert report.messages == 2
-    report2 = ReadReport(str(log.path), 0)
-    out = log._scan_chunk(
-        good + message(2, b"xyzw")[:-2] + b"\x05", {1: "/a"}, lambda ch: None, report2
-    )
-    assert out == [("/a", 11, 12, b"{}")] and report2.messages == 2
-    assert report2.error == f"record at chunk offset {len(good)} runs past its chunk"
-    report3 = ReadReport(str(log.path), 0)
-    out = log._scan_chunk(good + b"\x05\x00", {1: "/a", 2: "/b"}, lambda ch: None, report3)
-    assert out == [("/a", 11, 12, b"{}"), ("/b", 11, 12, b"[]")]
-    assert report3.messages == 2 and report3.error == ""
+    good = message(1, 11, b"{}") + message(2, 12, b"[]")
+    channels = channel(1, 0, "/a") + channel(2, 0, "/b")
+    for name, records, damage in (
+        ("cut", good + message(1, 13, b"xyz")[:-1], "runs past its chunk"),
+        ("cut-2", good + message(2, 13, b"xyzw")[:-2] + b"\x05", "runs past its chunk"),
+        ("head", good + b"\x05\x00", "does not read (error: unpack requires"),
+    ):
+        path = tmp_path / f"{name}.mcap"
+        path.write_bytes(build(channels, chunk(records), chunk(message(1, 14, b"{}"))))
+        log = McapLog.open(path)
+        assert list(log.messages(["/a"])) == [("/a", 11, 11, b"{}"), ("/a", 14, 14, b"{}")]
+        assert log.report is not None and log.report.complete and log.report.messages == 3
+        (what,) = log.report.damage
+        assert what.startswith(f"byte {8 + len(header()) + len(channels)}: "), what
+        assert f"chunk record at chunk offset {len(good)} {damage}" in what, what
 
 
 def _with_diagnostic(src: Path, dst: Path, after_tick: int, text: str) -> Path:

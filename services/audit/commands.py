@@ -1,8 +1,12 @@
 """The audit subcommands of ``posd``: inspect, replay, export, plot.
 
-:func:`register` adds them to :data:`services.cli.SUBCOMMANDS`. Each command prints
-``posd <command>: error: <message>`` and exits with status 2 for a user mistake (not an
-MCAP file, an unknown topic, a bad config, an unwritable output); never a traceback.
+:func:`register` adds them to :data:`services.cli.SUBCOMMANDS`. A user mistake (not an
+MCAP file, an unknown topic, a bad config, an unwritable output) or a damaged log prints
+one line, ``posd <command>: error: <message>`` naming the file and, for a damaged log,
+the byte offset and what is wrong, and exits with status 2; never a traceback. A damaged
+log (a chunk skipped, garbage where a record should be, payloads posd does not write) is
+still read as far as it can be and the command's output written from the rest; a file
+only cut short by a crash is no error (its output says it was not closed).
 """
 
 from __future__ import annotations
@@ -13,6 +17,7 @@ from collections.abc import Callable
 from typing import Any
 
 from services.audit.errors import AuditError
+from services.audit.mcap_read import watching
 
 EXIT_OK = 0
 EXIT_FINDING = 1
@@ -21,14 +26,28 @@ EXIT_USAGE = 2
 
 def _guarded(name: str, body: Callable[[argparse.Namespace], int]) -> Callable[..., int]:
     def run(args: argparse.Namespace) -> int:
-        try:
-            return body(args)
-        except AuditError as exc:
-            for line in str(exc).splitlines() or [type(exc).__name__]:
-                print(f"posd {name}: error: {line}", file=sys.stderr)
-            return EXIT_USAGE
-        except BrokenPipeError:  # e.g. `posd inspect LOG | head`
-            return EXIT_OK
+        with watching() as logs:
+            try:
+                code, error = body(args), ""
+            except AuditError as exc:
+                code, error = EXIT_USAGE, str(exc) or type(exc).__name__
+            except BrokenPipeError:  # e.g. `posd inspect LOG | head`
+                return EXIT_OK
+            except (KeyboardInterrupt, MemoryError):
+                raise
+            except Exception as exc:  # a bug or a file no check foresaw: still one line
+                where = f"{logs[-1].path}: byte {logs[-1].at}: " if logs else ""
+                code, error = EXIT_USAGE, f"{where}unexpected {type(exc).__name__}: {exc}"
+                error = " ".join(error.split())
+        for log in logs:  # a damaged log is the error (and the cause of any other)
+            damage = log.report.damage if log.report is not None else []
+            if damage:
+                more = f" (and {len(damage) - 1} more problems)" if len(damage) > 1 else ""
+                code, error = EXIT_USAGE, f"{log.path}: {damage[0]}{more}"
+                break
+        for line in error.splitlines():
+            print(f"posd {name}: error: {line}", file=sys.stderr)
+        return code
 
     return run
 

@@ -160,10 +160,7 @@ class _CsvTopic:
         self.path = path
         self.shape = flatten_shape(first)
         self.outline = _shape_keys(first)
-        try:
-            self.fh: TextIO = open(path, "w", newline="", encoding="utf-8")  # noqa: SIM115
-        except OSError as exc:
-            raise OutputError(f"--out: cannot write {path}: {exc.strerror or exc}") from None
+        self.fh = _open_out(path, "utf-8")
         self.writer = csv.writer(self.fh)
         header = ["log_time_ns [ns]"]
         for col, _path in self.shape:
@@ -193,11 +190,9 @@ class _CsvTopic:
 
 
 def _tum_line(msg: dict[str, Any]) -> str:
-    stamp = msg["timestamp"]
-    p = msg["pose"]["position"]
-    q = msg["pose"]["orientation"]
-    t = f"{stamp['sec']}.{stamp['nsec']:09d}"
-    return f"{t} {p['x']!r} {p['y']!r} {p['z']!r} {q['x']!r} {q['y']!r} {q['z']!r} {q['w']!r}\n"
+    stamp, p, q = msg["timestamp"], msg["pose"]["position"], msg["pose"]["orientation"]
+    values = [float(v) for v in (p["x"], p["y"], p["z"], q["x"], q["y"], q["z"], q["w"])]
+    return f"{int(stamp['sec'])}.{int(stamp['nsec']):09d} {' '.join(map(repr, values))}\n"
 
 
 def _prepare_out_dir(out_dir: Path) -> None:
@@ -216,14 +211,28 @@ def export_log(
     topics: list[str] | None,
     out_dir: str | os.PathLike[str],
 ) -> list[tuple[Path, int]]:
-    """Write the export files; returns ``(path, rows)`` per file written."""
-    log = McapLog.open(log_path)
-    all_topics = log.topics()
+    """Write the export files; returns ``(path, rows)`` per file written. Only JSON topics
+    are exported (a log posd did not write may have others: they are left out)."""
+    log = McapLog.open(log_path, full_pass=False)
     if topics:
         log.check_topics(topics)
         selected = list(dict.fromkeys(topics))
+        foreign = [t for t in selected if not log.is_json(t)]
+        if foreign:
+            raise AuditError(
+                f"--topic {', '.join(foreign)}: messages not in JSON (encoding "
+                f"{log.channel(foreign[0]).message_encoding!r}): only JSON topics are exported"
+            )
     else:
-        selected = [t for t in all_topics if fmt == "csv" or is_pose_topic(t)]
+        selected = [
+            t for t in log.topics() if log.is_json(t) and (fmt == "csv" or is_pose_topic(t))
+        ]
+        if not selected and fmt == "csv":
+            encodings = sorted({c.message_encoding for c in log.channels.values()})
+            raise AuditError(
+                f"{log.path}: no topic of JSON messages (its messages are "
+                f"{', '.join(encodings) or 'none'}): only JSON topics are exported"
+            )
     if fmt == "tum":
         bad = [t for t in selected if not is_pose_topic(t)]
         if bad:
@@ -237,47 +246,54 @@ def export_log(
         raise AuditError(f"--format {fmt!r}: expected csv or tum")
     out = Path(out_dir)
     _prepare_out_dir(out)
-    written: list[tuple[Path, int]] = []
-    if fmt == "csv":
-        files: dict[str, _CsvTopic] = {}
-        try:
-            for topic, log_time, _pub, payload in log.messages(selected):
+    files: dict[str, _CsvTopic | _TumTopic] = {}
+    if fmt == "tum":  # every selected pose topic gets its file, with its header line
+        for topic in selected:
+            files[topic] = _TumTopic(out / f"{file_stem(topic)}.tum", topic, log.path.name)
+    try:
+        for topic, log_time, _pub, payload in log.messages(selected):
+            try:
                 msg = decode(payload)
+                if not isinstance(msg, dict):
+                    raise TypeError(f"a JSON {type(msg).__name__}, not an object")
                 f = files.get(topic)
                 if f is None:
                     f = files[topic] = _CsvTopic(out / f"{file_stem(topic)}.csv", topic, msg)
                 f.write(log_time, msg)
-        finally:
-            for f in files.values():
-                f.close()
-        written = [(f.path, f.rows) for f in files.values()]
-        for topic in selected:  # a topic without messages still gets its (empty) file
-            if topic not in files:
-                path = out / f"{file_stem(topic)}.csv"
-                _write_text(path, "log_time_ns [ns]\n")
-                written.append((path, 0))
-    else:
-        handles: dict[str, tuple[Path, TextIO, list[int]]] = {}
-        try:
-            for topic in selected:
-                path = out / f"{file_stem(topic)}.tum"
-                try:
-                    fh: TextIO = open(path, "w", encoding="ascii")  # noqa: SIM115
-                except OSError as exc:
-                    raise OutputError(
-                        f"--out: cannot write {path}: {exc.strerror or exc}"
-                    ) from None
-                fh.write(f"# {topic} from {log.path.name}: timestamp tx ty tz qx qy qz qw\n")
-                handles[topic] = (path, fh, [0])
-            for topic, _lt, _pub, payload in log.messages(selected):
-                _path, out_fh, rows = handles[topic]
-                out_fh.write(_tum_line(decode(payload)))
-                rows[0] += 1
-        finally:
-            for _path, out_fh, _rows in handles.values():
-                out_fh.close()
-        written = [(path, rows[0]) for path, _fh, rows in handles.values()]
+            except (ValueError, KeyError, TypeError, AttributeError) as exc:
+                log.bad_message(topic, exc)
+    finally:
+        for f in files.values():
+            f.close()
+    written = [(f.path, f.rows) for f in files.values()]
+    for topic in selected:  # a topic without messages still gets its (empty) file
+        if topic not in files:
+            path = out / f"{file_stem(topic)}.csv"
+            _write_text(path, "log_time_ns [ns]\n")
+            written.append((path, 0))
     return written
+
+
+class _TumTopic:
+    def __init__(self, path: Path, topic: str, source: str) -> None:
+        self.path = path
+        self.fh = _open_out(path, "ascii")
+        self.fh.write(f"# {topic} from {source}: timestamp tx ty tz qx qy qz qw\n")
+        self.rows = 0
+
+    def write(self, _log_time: int, msg: dict[str, Any]) -> None:
+        self.fh.write(_tum_line(msg))
+        self.rows += 1
+
+    def close(self) -> None:
+        self.fh.close()
+
+
+def _open_out(path: Path, encoding: str) -> TextIO:
+    try:
+        return open(path, "w", newline="", encoding=encoding)
+    except OSError as exc:
+        raise OutputError(f"--out: cannot write {path}: {exc.strerror or exc}") from None
 
 
 def _write_text(path: Path, text: str) -> None:

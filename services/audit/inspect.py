@@ -25,6 +25,8 @@ from typing import Any
 from daq import messages as m
 from services.audit.mcap_read import McapLog, decode
 
+_DECODED = frozenset({"/daq/timing", "/diagnostics", "/estimate/state", "/truth/pose"})
+"""the posd topics inspect decodes (when their messages are JSON); others are counted"""
 GAP_FACTOR = 1.5
 """an interval longer than this many median intervals is a gap"""
 MAX_LISTED = 50
@@ -65,6 +67,8 @@ class TopicStats:
     max_gap_at_s: float = 0.0
     gaps: int = 0
     """intervals longer than GAP_FACTOR x the median interval"""
+    schema_encoding: str = ""
+    message_encoding: str = ""
 
 
 @dataclass
@@ -127,6 +131,13 @@ class InspectReport:
     end_point_error_m: float | None = None
     sensor_errors: dict[str, float] = field(default_factory=dict)
     sensor_error_sigmas: dict[str, float] = field(default_factory=dict)
+    library: str = ""
+    """the writer named in the MCAP header (any MCAP is inspected, not only posd's)"""
+    profile: str = ""
+    damage: list[str] = field(default_factory=list)
+    """what is wrong with the file (skipped chunks, garbage, unusable payloads), with byte
+    offsets (services.audit.mcap_read.ReadReport.damage)"""
+    messages_lost: int = 0
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -149,6 +160,15 @@ class InspectReport:
                 f"  recorded by   {self.software} on {self.host or '?'}, backend "
                 f"{self.backend or '?'}, config {self.config_source or '?'}"
             )
+        else:
+            lines.append(
+                f"  written by    {self.library or '?'} (profile {self.profile or 'none'}): "
+                "not a posd log, inspected generically"
+            )
+        for what in self.damage:
+            lines.append(f"  DAMAGED       {what}")
+        if self.messages_lost:
+            lines.append(f"  lost          {self.messages_lost} messages in skipped chunks")
         lines.append(
             f"  time span     {self.duration_s:.3f} s, {self.start_utc or '?'} .. "
             f"{self.end_utc or '?'} (UTC)"
@@ -156,13 +176,15 @@ class InspectReport:
         lines.append(f"  topics        {len(self.topics)}, {self.messages} messages")
         lines.append(
             f"    {'topic':<46} {'count':>7} {'rate Hz':>8} {'median ms':>9} {'max gap ms':>10}"
-            f" {'gaps':>5}"
+            f" {'gaps':>5}  schema (encoding)"
         )
         for t in self.topics:
             gap = f"{t.max_gap_ms:10.1f}" if t.count > 1 else f"{'-':>10}"
             lines.append(
                 f"    {t.topic:<46} {t.count:>7} {t.rate_hz:>8.2f} {t.median_interval_ms:>9.2f} "
-                f"{gap} {t.gaps:>5}" + (f"  (at {t.max_gap_at_s:.2f} s)" if t.gaps else "")
+                f"{gap} {t.gaps:>5}  {t.schema or '-'} ({t.schema_encoding or 'none'}, "
+                f"{t.message_encoding or '?'})"
+                + (f", gap at {t.max_gap_at_s:.2f} s" if t.gaps else "")
             )
         tm = self.timing
         if tm.ticks:
@@ -253,57 +275,59 @@ def classify(level: int, text: str) -> str:
 
 
 def inspect_log(path: str | os.PathLike[str]) -> InspectReport:
-    log = McapLog.open(path)
-    decoded_topics = {"/daq/timing", "/diagnostics", "/estimate/state", "/truth/pose"}
+    log = McapLog.open(path, full_pass=False)
     times: dict[str, list[int]] = {}
     lateness: list[int] = []
     process: list[int] = []
     timing = TimingStats()
     events: list[tuple[int, int, str, str]] = []
-    last_state: dict[str, Any] | None = None
-    estimate_ticks = 0
+    state: dict[str, Any] = {}
+    truth: list[tuple[float, float, float]] = []  # the first and the last pose
     truth_distance = 0.0
-    last_truth: tuple[float, float, float] | None = None
-    have_truth = False
+    decoded: dict[str, bool] = {}  # topic -> decoded here (a posd topic of JSON messages)
     for topic, log_time, _pub, payload in log.messages():
         lst = times.get(topic)
         if lst is None:
             lst = times[topic] = []
+            decoded[topic] = topic in _DECODED and log.is_json(topic)
         lst.append(log_time)
-        if topic not in decoded_topics:
+        if not decoded[topic]:
             continue
-        msg = decode(payload)
-        if topic == "/daq/timing":
-            timing.ticks += 1
-            if timing.first_tick is None:
-                timing.first_tick = msg["tick"]
-            timing.last_tick = msg["tick"]
-            lateness.append(msg["lateness_ns"])
-            process.append(msg.get("process_ns", 0))
-            slots = msg.get("missed_slots") or []
-            timing.missed += len(slots)
-            if len(timing.missed_slots) < MAX_LISTED:
-                timing.missed_slots.extend(slots[: MAX_LISTED - len(timing.missed_slots)])
-            timing.late += bool(msg.get("late"))
-            timing.overruns_total = max(timing.overruns_total, msg.get("overruns_total", 0))
-            timing.dropped_total = max(timing.dropped_total, msg.get("dropped_total", 0))
-            timing.queue_depth_max = max(timing.queue_depth_max, msg.get("queue_depth", 0))
-        elif topic == "/diagnostics":
-            events.append((log_time, int(msg.get("level", 0)), msg.get("name", ""), msg["message"]))
-        elif topic == "/estimate/state":
-            estimate_ticks += 1
-            last_state = msg
-        else:  # /truth/pose
-            pos = msg["pose"]["position"]
-            q = msg["pose"]["orientation"]
-            theta = 2.0 * math.atan2(q["z"], q["w"])
-            if last_truth is not None:
-                truth_distance += math.hypot(pos["x"] - last_truth[0], pos["y"] - last_truth[1])
-            last_truth = (pos["x"], pos["y"], theta)
-            have_truth = True
+        try:
+            msg = decode(payload)
+            if topic == "/daq/timing":
+                tick, late_ns = msg["tick"], int(msg["lateness_ns"])
+                slots = list(msg.get("missed_slots") or [])
+                lateness.append(late_ns)
+                process.append(int(msg.get("process_ns", 0)))
+                if timing.first_tick is None:
+                    timing.first_tick = tick
+                timing.ticks += 1
+                timing.last_tick = tick
+                timing.missed += len(slots)
+                timing.missed_slots.extend(slots[: max(MAX_LISTED - len(timing.missed_slots), 0)])
+                timing.late += bool(msg.get("late"))
+                timing.overruns_total = max(timing.overruns_total, msg.get("overruns_total", 0))
+                timing.dropped_total = max(timing.dropped_total, msg.get("dropped_total", 0))
+                timing.queue_depth_max = max(timing.queue_depth_max, msg.get("queue_depth", 0))
+            elif topic == "/diagnostics":
+                text = str(msg["message"])
+                events.append((log_time, int(msg.get("level", 0)), str(msg.get("name", "")), text))
+            elif topic == "/estimate/state":
+                pose = {k: float(msg[k]) for k in ("x_m", "y_m", "theta_rad")}
+                state = {"msg": msg, "pose": pose, "ticks": state.get("ticks", 0) + 1}
+            else:  # /truth/pose
+                pos, q = msg["pose"]["position"], msg["pose"]["orientation"]
+                x, y = float(pos["x"]), float(pos["y"])
+                if truth:
+                    truth_distance += math.hypot(x - truth[-1][0], y - truth[-1][1])
+                truth[1:] = [(x, y, 2.0 * math.atan2(q["z"], q["w"]))]
+        except (ValueError, KeyError, TypeError, AttributeError) as exc:
+            log.bad_message(topic, exc)
     rep = log.report
     assert rep is not None
     md = log.metadata.get("posd", {})
+    head = log.header
     out = InspectReport(
         path=str(log.path),
         file_bytes=rep.file_size,
@@ -317,42 +341,24 @@ def inspect_log(path: str | os.PathLike[str]) -> InspectReport:
         host=md.get("host", ""),
         backend=md.get("backend", ""),
         config_source=md.get("config_source", ""),
+        library=head.library if head else "",
+        profile=head.profile if head else "",
+        damage=rep.damage,  # the same list: a bad payload found below still shows
+        messages_lost=rep.messages_lost,
     )
-    all_first = min((v[0] for v in times.values() if v), default=None)
-    all_last = max((v[-1] for v in times.values() if v), default=None)
-    if all_first is not None and all_last is not None:
-        out.start_utc, out.end_utc = _utc(all_first), _utc(all_last)
-        out.duration_s = (all_last - all_first) / 1e9
-    t0 = all_first or 0
+    starts = [v[0] for v in times.values()]
+    t0 = min(starts, default=0)
+    if starts:
+        t1 = max(v[-1] for v in times.values())
+        out.start_utc, out.end_utc, out.duration_s = _utc(t0), _utc(t1), (t1 - t0) / 1e9
     for topic in log.topics():
-        ts = times.get(topic, [])
-        try:
-            schema = log.schema_name(topic)
-        except KeyError:
-            schema = ""
-        st = TopicStats(topic, schema, count=len(ts))
-        if ts:
-            st.first_s, st.last_s = (ts[0] - t0) / 1e9, (ts[-1] - t0) / 1e9
-        if len(ts) > 1:
-            ts_sorted = sorted(ts)
-            intervals = [b - a for a, b in itertools.pairwise(ts_sorted)]
-            span = ts_sorted[-1] - ts_sorted[0]
-            st.rate_hz = (len(ts) - 1) / (span / 1e9) if span > 0 else 0.0
-            med = sorted(intervals)[len(intervals) // 2]
-            st.median_interval_ms = med / 1e6
-            worst = max(range(len(intervals)), key=intervals.__getitem__)
-            st.max_gap_ms = intervals[worst] / 1e6
-            st.max_gap_at_s = (ts_sorted[worst] - t0) / 1e9
-            if med > 0:
-                st.gaps = sum(1 for iv in intervals if iv > GAP_FACTOR * med)
-        out.topics.append(st)
+        out.topics.append(_topic_stats(log, topic, times.get(topic, []), t0))
     if lateness:
-        lat = sorted(lateness)
+        lat, pro = sorted(lateness), sorted(process)
         timing.lateness_p50_ms = _percentile(lat, 50) / 1e6
         timing.lateness_p90_ms = _percentile(lat, 90) / 1e6
         timing.lateness_p99_ms = _percentile(lat, 99) / 1e6
         timing.lateness_max_ms = lat[-1] / 1e6
-        pro = sorted(process)
         timing.process_p50_us = _percentile(pro, 50) / 1e3
         timing.process_p99_us = _percentile(pro, 99) / 1e3
     out.timing = timing
@@ -360,31 +366,61 @@ def inspect_log(path: str | os.PathLike[str]) -> InspectReport:
         kind = classify(level, text)
         out.event_counts[kind] = out.event_counts.get(kind, 0) + 1
         if out.event_counts[kind] <= MAX_LISTED:  # counts complete, list capped per kind
+            level_name = _LEVELS.get(level, str(level))
             out.events.append(
-                Event(
-                    (log_time - t0) / 1e9,
-                    _utc(log_time),
-                    _LEVELS.get(level, str(level)),
-                    kind,
-                    name,
-                    text,
-                )
+                Event((log_time - t0) / 1e9, _utc(log_time), level_name, kind, name, text)
             )
-    out.estimate_ticks = estimate_ticks
-    if last_state is not None:
-        out.distance_m = last_state.get("distance_m")
-        out.final_pose = {k: last_state[k] for k in ("x_m", "y_m", "theta_rad")}
-        out.sensor_errors = dict(last_state.get("sensor_errors", {}))
-        cov = last_state.get("covariance_diagonal", {})
+    if state:
+        _final_state(out, log, state)
+    if truth:
+        out.truth_distance_m = truth_distance
+        out.final_truth = dict(zip(("x_m", "y_m", "theta_rad"), truth[-1], strict=True))
+        if out.final_pose is not None:
+            out.end_point_error_m = math.hypot(
+                out.final_pose["x_m"] - truth[-1][0], out.final_pose["y_m"] - truth[-1][1]
+            )
+    return out
+
+
+def _topic_stats(log: McapLog, topic: str, ts: list[int], t0: int) -> TopicStats:
+    channel = log.channel(topic)
+    schema = log.schemas.get(channel.schema_id)
+    st = TopicStats(
+        topic,
+        schema.name if schema else "",
+        count=len(ts),
+        schema_encoding=schema.encoding if schema else "",
+        message_encoding=channel.message_encoding,
+    )
+    if ts:
+        st.first_s, st.last_s = (ts[0] - t0) / 1e9, (ts[-1] - t0) / 1e9
+    if len(ts) > 1:
+        ts = sorted(ts)
+        intervals = [b - a for a, b in itertools.pairwise(ts)]
+        span = ts[-1] - ts[0]
+        st.rate_hz = (len(ts) - 1) / (span / 1e9) if span > 0 else 0.0
+        med = sorted(intervals)[len(intervals) // 2]
+        st.median_interval_ms = med / 1e6
+        worst = max(range(len(intervals)), key=intervals.__getitem__)
+        st.max_gap_ms = intervals[worst] / 1e6
+        st.max_gap_at_s = (ts[worst] - t0) / 1e9
+        if med > 0:
+            st.gaps = sum(1 for iv in intervals if iv > GAP_FACTOR * med)
+    return st
+
+
+def _final_state(out: InspectReport, log: McapLog, state: dict[str, Any]) -> None:
+    """The last /estimate/state: distance, pose, sensor errors and their 1-sigma."""
+    msg = state["msg"]
+    out.estimate_ticks = state["ticks"]
+    out.final_pose = state["pose"]
+    try:
+        out.distance_m = msg.get("distance_m")
+        out.sensor_errors = {k: float(v) for k, v in dict(msg.get("sensor_errors", {})).items()}
+        cov = dict(msg.get("covariance_diagonal", {}))
         for name in out.sensor_errors:
             key = sigma_key(name, cov)
             if key is not None:
-                out.sensor_error_sigmas[name] = math.sqrt(max(cov[key], 0.0))
-    if have_truth and last_truth is not None:
-        out.truth_distance_m = truth_distance
-        out.final_truth = dict(zip(("x_m", "y_m", "theta_rad"), last_truth, strict=True))
-        if out.final_pose is not None:
-            out.end_point_error_m = math.hypot(
-                out.final_pose["x_m"] - last_truth[0], out.final_pose["y_m"] - last_truth[1]
-            )
-    return out
+                out.sensor_error_sigmas[name] = math.sqrt(max(float(cov[key]), 0.0))
+    except (ValueError, TypeError) as exc:
+        log.bad_message("/estimate/state", exc)

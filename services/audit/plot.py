@@ -22,7 +22,7 @@ from typing import Any
 
 from services.audit.errors import AuditError, OutputError
 from services.audit.inspect import sigma_key
-from services.audit.mcap_read import McapLog, decode, quaternion_yaw
+from services.audit.mcap_read import McapLog, decode
 
 BIASES = (
     ("gyro_bias_rps", "gyro bias [rad/s]"),
@@ -55,8 +55,10 @@ class PlotData:
 
 
 def _pose_xy_theta(msg: dict[str, Any]) -> tuple[float, float, float]:
-    pose = msg["pose"]
-    return pose["position"]["x"], pose["position"]["y"], quaternion_yaw(pose["orientation"])
+    p, q = msg["pose"]["position"], msg["pose"]["orientation"]
+    x, y, z, w = (float(q[k]) for k in "xyzw")
+    yaw = math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+    return float(p["x"]), float(p["y"]), yaw
 
 
 def collect(log: McapLog) -> PlotData:
@@ -75,64 +77,79 @@ def collect(log: McapLog) -> PlotData:
     for topic, log_time, _pub, payload in log.messages(topics):
         if t0 is None:
             t0 = log_time
-        ts = (log_time - t0) / 1e9
-        msg = decode(payload)
-        if topic == "/estimate/state":
-            e = data.estimate
-            e.t.append(ts)
-            e.x.append(msg["x_m"])
-            e.y.append(msg["y_m"])
-            e.theta.append(msg["theta_rad"])
-            errors = msg.get("sensor_errors", {})
-            cov = msg.get("covariance_diagonal", {})
-            for name in bias_names:
-                if name in errors:
-                    vals, sig = data.biases.setdefault(name, ([], []))
-                    key = sigma_key(name, cov)
-                    vals.append(errors[name])
-                    sig.append(math.sqrt(max(cov[key], 0.0)) if key else math.nan)
-        elif topic == "/truth/pose":
-            x, y, th = _pose_xy_theta(msg)
-            tr = data.truth
-            tr.t.append(ts)
-            tr.x.append(x)
-            tr.y.append(y)
-            tr.theta.append(th)
-        elif topic.startswith("/baseline/"):
-            name = topic.split("/")[2]
-            x, y, th = _pose_xy_theta(msg)
-            b = data.baselines.setdefault(name, _Track())
-            b.t.append(ts)
-            b.x.append(x)
-            b.y.append(y)
-            b.theta.append(th)
-        elif topic == "/diagnostics":
-            text = msg.get("message", "")
-            if text.startswith("change detected: "):
-                label = text[len("change detected: ") :].split(":", 1)[0]
-                open_events[label] = len(raw_events)
-                raw_events.append((log_time, None, label))
-            elif text.startswith("change ended: "):
-                label = text[len("change ended: ") :].rsplit(" after ", 1)[0]
-                idx = open_events.pop(label, None)
-                if idx is not None:
-                    start, _end, lab = raw_events[idx]
-                    raw_events[idx] = (start, log_time, lab)
-        else:  # /fusion/status/<source>
-            source = msg.get("source") or topic.rsplit("/", 1)[-1]
-            ts_list, values, rejected = data.innovations.setdefault(source, ([], [], []))
-            for nu, s in zip(msg["innovation"], msg["innovation_variance"], strict=False):
-                if nu is None or s is None or not s > 0:
-                    continue
-                ts_list.append(ts)
-                values.append(nu / math.sqrt(s))
-                rejected.append(bool(msg.get("rejected")))
+        try:
+            msg = decode(payload)
+            if topic == "/diagnostics":
+                _take_event(msg, log_time, open_events, raw_events)
+            else:
+                _take(data, topic, (log_time - t0) / 1e9, msg, bias_names)
+        except (ValueError, KeyError, TypeError, AttributeError) as exc:
+            log.bad_message(topic, exc)
     base = t0 or 0
     data.events = [
         ((s - base) / 1e9, None if e is None else (e - base) / 1e9, label)
         for s, e, label in raw_events
     ]
     return data
+
+
+def _take(data: PlotData, topic: str, ts: float, msg: Any, bias_names: list[str]) -> None:
+    """One message of a plotted topic into ``data`` (raises ValueError, KeyError,
+    TypeError or AttributeError for one posd does not write, leaving ``data`` as it was)."""
+    if topic == "/estimate/state":
+        point = [float(msg[k]) for k in ("x_m", "y_m", "theta_rad")]
+        errors, cov = dict(msg.get("sensor_errors", {})), dict(msg.get("covariance_diagonal", {}))
+        biases = []
+        for name in bias_names:
+            if name in errors:
+                key = sigma_key(name, cov)
+                sigma = math.sqrt(max(float(cov[key]), 0.0)) if key else math.nan
+                biases.append((name, float(errors[name]), sigma))
+        track = data.estimate
+        for name, value, sigma in biases:
+            vals, sig = data.biases.setdefault(name, ([], []))
+            vals.append(value)
+            sig.append(sigma)
+    elif topic == "/truth/pose" or topic.startswith("/baseline/"):
+        point = list(_pose_xy_theta(msg))
+        track = (
+            data.truth
+            if topic == "/truth/pose"
+            else data.baselines.setdefault(topic.split("/")[2], _Track())
+        )
+    elif topic.startswith("/fusion/status/"):
+        source = str(msg.get("source") or topic.rsplit("/", 1)[-1])
+        pairs = zip(msg["innovation"], msg["innovation_variance"], strict=False)
+        normalised = [nu / math.sqrt(s) for nu, s in pairs if nu is not None and s and s > 0]
+        ts_list, values, rejected = data.innovations.setdefault(source, ([], [], []))
+        ts_list.extend([ts] * len(normalised))
+        values.extend(normalised)
+        rejected.extend([bool(msg.get("rejected"))] * len(normalised))
+        return
+    else:
+        return
+    for column, value in zip((track.t, track.x, track.y, track.theta), [ts, *point], strict=True):
+        column.append(value)
+
+
+def _take_event(
+    msg: Any,
+    log_time: int,
+    open_events: dict[str, int],
+    raw_events: list[tuple[int, int | None, str]],
+) -> None:
+    """A change-detection episode's start or end from a /diagnostics message."""
+    text = str(msg.get("message", ""))
+    if text.startswith("change detected: "):
+        label = text[len("change detected: ") :].split(":", 1)[0]
+        open_events[label] = len(raw_events)
+        raw_events.append((log_time, None, label))
+    elif text.startswith("change ended: "):
+        label = text[len("change ended: ") :].rsplit(" after ", 1)[0]
+        idx = open_events.pop(label, None)
+        if idx is not None:
+            start, _end, lab = raw_events[idx]
+            raw_events[idx] = (start, log_time, lab)
 
 
 def _unwrap(values: list[float]) -> list[float]:
@@ -182,7 +199,7 @@ def plot_log(log_path: str | os.PathLike[str], out: str | os.PathLike[str]) -> P
         out_path.exists() and not os.access(out_path, os.W_OK)
     ):
         raise OutputError(f"--out {out_path}: not writable")
-    log = McapLog.open(log_path)
+    log = McapLog.open(log_path, full_pass=False)
     data = collect(log)
     if not data.estimate.t:
         raise AuditError(f"{log.path}: no /estimate/state messages to plot")
