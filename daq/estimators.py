@@ -16,8 +16,10 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import cache
 from typing import Any
 
+import numpy as np
 from pydantic import ValidationError
 
 from fusion.errors import FusionError, NumericalError
@@ -119,3 +121,23 @@ class Estimators:
         if math.isfinite(pose.x_m) and math.isfinite(pose.y_m) and math.isfinite(pose.theta_rad):
             self.last_pose = pose
         return StepResult(output, poses)
+
+
+def covariance_lists(output: Any) -> tuple[list[float], list[float]]:
+    """``(pose_covariance, covariance_diagonal)`` of a FusionOutput as lists of Python
+    floats, read from its covariance matrix in one numpy call (its properties of the
+    same names index the matrix element by element: ~12 us a tick instead of ~1)."""
+    P = output.covariance
+    flat, cut = _covariance_indices(P.shape[0])
+    both = P.take(flat).tolist()
+    return both[:cut], both[cut:]
+
+
+@cache
+def _covariance_indices(n: int) -> tuple[Any, int]:
+    """Flat indices into an n x n covariance of its pose block (row-major), then of its
+    diagonal; and the pose block's length."""
+    from fusion.error_model import POSE_INDICES
+
+    pose = [i * n + j for i in POSE_INDICES for j in POSE_INDICES]
+    return np.array(pose + [i * n + i for i in range(n)], dtype=np.intp), len(pose)

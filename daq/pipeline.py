@@ -21,7 +21,7 @@ from time import perf_counter_ns
 from typing import Any
 
 from daq import messages as m
-from daq.estimators import Estimators, StepResult
+from daq.estimators import Estimators, StepResult, covariance_lists
 from daq.mcap_writer import Encoder, Record
 from daq.prefilters import ButterworthPrefilter
 from daq.sampler import ReplayTicker, Tick
@@ -610,14 +610,19 @@ class Pipeline:
         if math.isfinite(step):
             stats.distance_m += step
         stats.last_speed_mps = speed
-        errors = dict(zip(out.error_names, m.finite_list(out.error_estimates), strict=False))
-        stats.sensor_errors = {k: v for k, v in errors.items() if v is not None}
+        names, estimates = out.error_names, out.error_estimates
+        errors = dict(zip(names, m.finite_floats(estimates), strict=False))
+        # the stats keep only the finite ones (the message has 0.0 for the others)
+        stats.sensor_errors = errors.copy()
+        if not math.isfinite(sum(estimates)):
+            for name, value in zip(names, estimates, strict=False):
+                if not math.isfinite(value):
+                    stats.sensor_errors.pop(name, None)
         x, y, theta = m.finite(pose.x_m), m.finite(pose.y_m), m.finite(pose.theta_rad)
         if full:
             append(("/estimate/pose", wall_t, m.pose_in_frame(wall_t, NAV_FRAME, x, y, theta)))
-            append(
-                ("/tf", wall_t, m.frame_transform(wall_t, NAV_FRAME, BODY_FRAME, x, y, theta))
-            )
+            append(("/tf", wall_t, m.frame_transform(wall_t, NAV_FRAME, BODY_FRAME, x, y, theta)))
+        pose_covariance, diagonal = covariance_lists(out)
         state: m.StateMessage = {
             "t_ns": t_ns,
             "tick": index,
@@ -626,12 +631,12 @@ class Pipeline:
             "theta_rad": theta,
             "speed_mps": m.finite(speed),
             "yaw_rate_rps": m.finite(out.yaw_rate_rps),
-            "sensor_errors": {k: 0.0 if v is None else v for k, v in errors.items()},
+            "sensor_errors": errors,
             "covariance_diagonal": dict(
-                zip(out.state_names, m.finite_floats(out.covariance_diagonal), strict=False)
+                zip(out.state_names, m.finite_floats(diagonal), strict=False)
             ),
             "distance_m": stats.distance_m,
-            "pose_covariance": m.finite_floats(out.pose_covariance),
+            "pose_covariance": m.finite_floats(pose_covariance),
             "at_rest": bool(out.at_rest),
         }
         append(("/estimate/state", wall_t, state))
@@ -789,4 +794,3 @@ def backend_ticks(
         except StopIteration:
             return
         yield tick, backend.read_all(tick.deadline_ns)
-
