@@ -194,11 +194,6 @@ class _CountingStream:
         self._raw.close()
 
 
-def chunk_appender(writer: Writer, chunk_size: int) -> Callable[[int, int, bytes, int], None]:
-    """``writer.add_message`` (kept for callers of the former fast path)."""
-    return writer.add_message
-
-
 class McapLogWriter:
     """Writes records to rotating, self-contained MCAP files in ``out_dir``.
 
