@@ -30,6 +30,7 @@ import pandas as pd
 import pytest
 
 from services import cli
+from services.audit.replay import replay_log
 from services.fleet import report as fleet_report
 from services.fleet import scan as fleet_scan
 from services.fleet import table as fleet_table
@@ -57,6 +58,7 @@ class Fleet:
     corrupt: Path
     foreign: Path
     torn: Path
+    replayed: Path
     files: int
     logs_expected: int
 
@@ -93,8 +95,13 @@ def fleet(tmp_path_factory: pytest.TempPathFactory) -> Fleet:
     corrupt.write_bytes(random.Random(17).randbytes(4096))
     foreign = logs / "foreign.mcap"
     _foreign_mcap(foreign)
+    replayed = logs / "replays" / "alpha-replay.mcap"
+    replayed.parent.mkdir()
+    first_alpha = sorted((logs / "alpha").glob("*.mcap"))[0]
+    soft = softer_gyro_config(root / "soft.toml")
+    replay_log(first_alpha, config_path=str(soft), out=replayed)  # a replay's output
     files = len(list(logs.rglob("*.mcap")))
-    return Fleet(root, logs, corrupt, foreign, torn, files, logs_expected=7)
+    return Fleet(root, logs, corrupt, foreign, torn, replayed, files, logs_expected=8)
 
 
 # -- the scan -------------------------------------------------------------------------------
@@ -103,12 +110,14 @@ def fleet(tmp_path_factory: pytest.TempPathFactory) -> Fleet:
 def test_scan_one_row_per_log(fleet: Fleet, tmp_path: Path) -> None:
     out = tmp_path / "fleet.parquet"
     result = fleet_scan.scan([str(fleet.logs)], out, workers=2, processes=False)
-    assert (result.scanned, result.files, result.rows) == (7, fleet.files, 7)
+    assert (result.scanned, result.files, result.rows) == (8, fleet.files, 8)
     assert not fleet_table.parts_dir(out).exists()  # merged and removed
 
     df = pd.read_parquet(out)
-    assert len(df) == 7 and df["log_key"].is_unique
-    good = df[df["ok"]]
+    assert len(df) == 8 and df["log_key"].is_unique
+    replayed = df[df["log_key"] == str(fleet.replayed)].iloc[0]
+    assert replayed["ok"] and replayed["replay_of"] == str(sorted(fleet.logs.glob("alpha/*"))[0])
+    good = df[df["ok"] & df["replay_of"].isna()]
     assert sorted(good["robot_id"]) == ["alpha", "alpha", "beta", "beta", "gamma"]
     assert good["start_utc"].dt.tz is not None
     gamma = good[good["robot_id"] == "gamma"].iloc[0]
@@ -144,14 +153,18 @@ def test_scan_one_row_per_log(fleet: Fleet, tmp_path: Path) -> None:
         "SELECT robot_id, count(*) AS logs, sum(ticks) AS ticks, max(lateness_p99_ms) "
         f"FROM '{out}' WHERE ok GROUP BY robot_id ORDER BY robot_id"
     ).fetchall()
-    assert [(r[0], r[1]) for r in rows] == [("alpha", 2), ("beta", 2), ("gamma", 1)]
+    assert [(r[0], r[1]) for r in rows] == [("alpha", 3), ("beta", 2), ("gamma", 1)]
     assert rows[2][2] == 300
     (errors,) = con.execute(f"SELECT count(*) FROM '{out}' WHERE error IS NOT NULL").fetchone()
     assert errors == 2
     (zv,) = con.execute(
         f"SELECT sum(change_causes['zero_velocity']) FROM '{out}' WHERE robot_id = 'alpha'"
     ).fetchone()
-    assert zv >= 2
+    assert zv >= 3
+
+    report = fleet_report.report(out, tmp_path / "report", plots=False)
+    assert (report.robots, report.logs) == (3, 5)  # no replay output, no bad file
+    assert {t.robot_id for t in report.trends} == set()  # fewer than 3 logs a robot
 
 
 def _dies_once(marker: Path, task: fleet_scan.LogTask, config: str | None) -> dict[str, Any]:
@@ -195,17 +208,17 @@ def test_interrupted_scan_resumes(fleet: Fleet, tmp_path: Path) -> None:
     first = fleet_scan.scan(
         [str(fleet.logs)], out, workers=1, processes=False, task=slow, batch_rows=1
     )
-    assert first.interrupted and 2 <= first.rows < 7
+    assert first.interrupted and 2 <= first.rows < 8
     done = set(pd.read_parquet(out)["log_key"])
     assert len(done) == first.rows
 
     second = fleet_scan.scan([str(fleet.logs)], out, workers=2, processes=False, resume=True)
-    assert second.skipped_files > 0 and second.scanned == 7 - len(done)
+    assert second.skipped_files > 0 and second.scanned == 8 - len(done)
     df = pd.read_parquet(out)
-    assert len(df) == 7 and df["log_key"].is_unique  # each log exactly once
+    assert len(df) == 8 and df["log_key"].is_unique  # each log exactly once
     assert done <= set(df["log_key"])
     again = fleet_scan.scan([str(fleet.logs)], out, workers=1, processes=False, resume=True)
-    assert again.scanned == 0 and again.rows == 7
+    assert again.scanned == 0 and again.rows == 8
 
 
 @pytest.mark.parametrize(

@@ -2,8 +2,9 @@
 robots' wheel scale, track or gyro bias drifts.
 
 The trend test, per robot and parameter (:data:`DRIFT_PARAMETERS`), over the robot's
-audited logs (``ok``, with the estimate and its 1 sigma): a weighted least-squares line
-``value = a + b * t`` (``t`` in days since the robot's first log, weights ``1 / sigma^2``),
+audited logs (``ok``, not a ``posd replay`` output, with the estimate and its 1 sigma): a
+weighted least-squares line ``value = a + b * t`` (``t`` in days since the robot's first
+log, weights ``1 / sigma^2``),
 the slope's standard error ``1 / sqrt(sum w (t - t_w)^2)`` scaled by the Birge ratio
 ``sqrt(chi^2 / (n - 2))`` when that exceeds 1 (the run-to-run scatter is larger than the
 filter's own sigma says: a gyro's turn-on bias differs every run), and a two-sided test of
@@ -105,6 +106,12 @@ class Series:
     sigmas: list[float] = field(default_factory=list)
 
 
+def audited(row: dict[str, Any]) -> bool:
+    """A row the report uses: audited, with robot and start, not a replay's output."""
+    has_place = row.get("robot_id") is not None and row.get("start_utc") is not None
+    return bool(row.get("ok")) and has_place and not row.get("replay_of")
+
+
 def series_of(table: Any, parameters: Sequence[str]) -> dict[str, dict[str, Series]]:
     """robot -> parameter -> its audited logs' estimates, in time order."""
     cols = set(table.column_names)
@@ -113,10 +120,8 @@ def series_of(table: Any, parameters: Sequence[str]) -> dict[str, dict[str, Seri
         key=lambda r: (str(r.get("robot_id")), r.get("start_utc") is None, r.get("start_utc"))
     )
     out: dict[str, dict[str, Series]] = {}
-    for r in rows:
-        robot, start = r.get("robot_id"), r.get("start_utc")
-        if not r.get("ok") or robot is None or start is None:
-            continue
+    for r in filter(audited, rows):
+        robot, start = r["robot_id"], r["start_utc"]
         per = out.setdefault(robot, {})
         for p in parameters:
             value_col, sigma_col = f"est_{p}", f"est_{p}_sigma"
@@ -292,9 +297,5 @@ def report(
             path = out / f"{_safe_name(robot)}.png"
             plot_robot(robot, per, found, path)
             written.append(str(path))
-    logs = (
-        sum(1 for r in table.select(["ok"]).to_pylist() if r["ok"])
-        if "ok" in table.column_names
-        else 0
-    )
+    logs = sum(1 for r in table.to_pylist() if audited(r))
     return ReportResult(str(out), len(series), logs, alpha, found, written, str(csv_path))

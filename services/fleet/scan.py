@@ -9,13 +9,16 @@ through two rounds of Dask tasks:
    the files of one run share it; they are grouped (:func:`group_runs`, ordered by their
    sequence number) into one *log*. A file without the record (a foreign MCAP, a corrupt
    file) is a log of its own. A ``posd replay`` output carries the record of its source
-   and a ``posd.replay`` record: a log of its own, too.
+   and a ``posd.replay`` record: a log of its own, with ``replay_of`` (the report leaves
+   it out).
 2. :func:`scan_log`, one task per log: :func:`services.audit.inspect.inspect_log` on each
    file (integrity, timing, events, distance, the final sensor-error estimates with their
    1 sigma) and, with ``--config``, :func:`services.audit.replay.replay_log` over the
-   run's files into a temporary MCAP, itself inspected for the replay's change events and
-   sensor errors. A log that cannot be read is a row with its ``error``, never a failed
-   scan.
+   run's files into a temporary MCAP (deleted after), whose ``/diagnostics`` and last
+   ``/estimate/state`` give the replay's change events and sensor errors with their 1
+   sigma (``replay_log`` writes a file whenever it is given a config). A log that cannot
+   be read is a row with its ``error``, a failed replay one with its ``replay_error``,
+   never a failed scan.
 
 Dask does the scheduling and the retries: the tasks are submitted with ``retries``
 (an exception a task raises: e.g. a file system's transient error) and the scheduler
@@ -38,6 +41,7 @@ filter's sensor-error names): see :data:`BASE_COLUMNS`, and per sensor error ``N
 
 from __future__ import annotations
 
+import contextlib
 import glob
 import hashlib
 import json
@@ -117,12 +121,13 @@ class Probe:
     robot_id: str = ""
     host: str = ""
     wall_at_start_ns: int | None = None
+    replay_of: str = ""
+    """a ``posd replay`` output: the log it replayed"""
 
 
 def probe_file(path: str) -> Probe:
     """The file's ``posd`` metadata (a Dask task). Never raises for a bad file: a file
     without the record is its own log (:func:`scan_log` says what is wrong)."""
-    from services.audit.errors import AuditError
     from services.audit.mcap_read import McapLog
 
     match = _SEQ.search(path)
@@ -130,14 +135,17 @@ def probe_file(path: str) -> Probe:
     try:
         log = McapLog.open(path, full_pass=False)
         md = log.posd_metadata()
-    except AuditError:
-        return Probe(path, "", seq)
-    except Exception:
+    except Exception:  # AuditError, or a file no check foresaw: scan_log says what
         return Probe(path, "", seq)
     robot = robot_of(md)
-    if "posd.replay" in log.metadata:  # a replay's output: not one of the run's files
-        return Probe(path, "", seq, robot, md.get("host", ""), _int(md.get("wall_at_start_ns")))
     wall = _int(md.get("wall_at_start_ns"))
+    replayed = log.metadata.get("posd.replay")
+    if replayed is not None:  # a replay's output: not one of the run's files
+        source = replayed.get("source") or "?"
+        # its config is the replay's: the robot is the source's (if it is still there)
+        with contextlib.suppress(Exception):
+            robot = robot_of(McapLog.open(source, full_pass=False).posd_metadata())
+        return Probe(path, "", seq, robot, md.get("host", ""), wall, replay_of=source)
     parts = (os.path.dirname(path), md.get("host", ""), md.get("pid", ""), str(wall), robot)
     return Probe(path, "\0".join(parts) if wall is not None else "", seq, robot, parts[1], wall)
 
@@ -167,6 +175,7 @@ class LogTask:
     robot_id: str = ""
     host: str = ""
     wall_at_start_ns: int | None = None
+    replay_of: str = ""
 
     @property
     def key(self) -> str:
@@ -185,7 +194,7 @@ def group_runs(probes: Iterable[Probe]) -> list[LogTask]:
     alone: list[Probe] = []
     for p in probes:
         (runs.setdefault(p.run, []) if p.run else alone).append(p)
-    tasks = [LogTask((p.path,), p.robot_id, p.host, p.wall_at_start_ns) for p in alone]
+    tasks = [LogTask((p.path,), p.robot_id, p.host, p.wall_at_start_ns, p.replay_of) for p in alone]
     for members in runs.values():
         members.sort(key=lambda p: (p.seq, p.path))
         first = members[0]
@@ -290,6 +299,7 @@ def scan_log(task: LogTask, config: str | None = None) -> dict[str, Any]:
         "n_files": len(task.files),
         "robot_id": task.robot_id or None,
         "host": task.host or None,
+        "replay_of": task.replay_of or None,
         "worker": socket.gethostname(),
         "ok": False,
     }
@@ -367,7 +377,6 @@ def _fill_from_reports(row: dict[str, Any], task: LogTask, reports: Sequence[Any
 
 def _fill_from_replay(row: dict[str, Any], task: LogTask, config: str) -> None:
     from services.audit.errors import AuditError
-    from services.audit.inspect import inspect_log
     from services.audit.replay import replay_log
 
     row["replay_config"] = config
@@ -377,8 +386,7 @@ def _fill_from_replay(row: dict[str, Any], task: LogTask, config: str) -> None:
             result = replay_log(
                 task.files[0], config_path=config, out=out, continued=task.files[1:]
             )
-            replayed = inspect_log(out)
-            _faults, changes = _event_causes([replayed], [str(out)])
+            changes, sigmas = _replayed_summary(out)
         except AuditError as exc:
             row["replay_error"] = _one_line(exc)
             return
@@ -395,8 +403,36 @@ def _fill_from_replay(row: dict[str, Any], task: LogTask, config: str) -> None:
         replay_changes=sum(changes.values()),
         replay_change_causes=sorted(changes.items()),
     )
-    errors = d.replayed_errors or replayed.sensor_errors
-    row.update(_estimates("replay_est_", errors, replayed.sensor_error_sigmas))
+    row.update(_estimates("replay_est_", d.replayed_errors, sigmas))
+
+
+def _replayed_summary(path: Path) -> tuple[dict[str, int], dict[str, float]]:
+    """The replayed log's change events by cause and its final sensor-error sigmas (from
+    its ``/diagnostics`` and last ``/estimate/state``; cheaper than a whole inspect)."""
+    from services.audit import inspect as audit_inspect
+    from services.audit.mcap_read import McapLog, decode
+
+    changes: dict[str, int] = {}
+    last_state = None
+    log = McapLog.open(path, full_pass=False)
+    for topic, _t, _pub, payload in log.messages(["/diagnostics", "/estimate/state"]):
+        if topic == "/estimate/state":
+            last_state = payload
+            continue
+        msg = decode(payload)
+        text = str(msg["message"])
+        if audit_inspect.classify(int(msg.get("level", 0)), text) == "change":
+            cause = change_cause(text)
+            changes[cause] = changes.get(cause, 0) + 1
+    sigmas: dict[str, float] = {}
+    if last_state is not None:
+        state = decode(last_state)
+        cov = dict(state.get("covariance_diagonal", {}))
+        for name in state.get("sensor_errors", {}):
+            key = audit_inspect.sigma_key(name, cov)
+            if key is not None and cov[key] is not None:
+                sigmas[name] = math.sqrt(max(float(cov[key]), 0.0))
+    return changes, sigmas
 
 
 # -- the scan -------------------------------------------------------------------------------
@@ -491,7 +527,7 @@ class _Progress:
             sys.stderr.flush()
 
 
-class _Cluster:
+class Cluster:
     """A Dask client: to ``scheduler``, or to an embedded ``LocalCluster``."""
 
     def __init__(self, scheduler: str | None, workers: int | None, processes: bool) -> None:
@@ -602,7 +638,7 @@ def scan(
         shutil.rmtree(fleet_table.parts_dir(out_path), ignore_errors=True)
     todo = [p for p in paths if p not in done]
     started = time.perf_counter()
-    cluster = _Cluster(scheduler, workers, processes)
+    cluster = Cluster(scheduler, workers, processes)
     scanned = errors = 0
     log_seconds = 0.0
     error_lines: list[str] = []

@@ -42,6 +42,7 @@ def base_columns() -> dict[str, Any]:
         "host": pa.string(),
         "software": pa.string(),
         "backend": pa.string(),
+        "replay_of": pa.string(),  # a posd replay output: the log it replayed
         "start_utc": utc,  # the run's start (metadata wall_at_start_ns), else 1st message
         "end_utc": utc,
         "duration_s": pa.float64(),
