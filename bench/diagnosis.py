@@ -3,9 +3,10 @@
     python -m bench.diagnosis --json PATH [--runs N] [--seed S] [--no-real]
 
 **Simulated part.** The virtual robot (:mod:`hal.virtual`) drives one programme
-(:data:`SCENARIO`: 2 s at rest, straights, a left and a right turn, speed changes, a stop,
-33.5 s in all), with its random slip bursts and bumps switched off so that the injected
-event is the only one (every other error source of the simulator stays on: slip noise,
+(:data:`SCENARIO`: 2 s at rest, 14 s of motion in which the alarm statistics learn what
+is normal, then the test part: a right turn, a straight, a stop and a slow turn; 35.5 s),
+with its random slip bursts and bumps switched off so that the injected event is the only
+one (every other error source of the simulator stays on: slip noise,
 load-transfer slip, radii, track, gyro and accelerometer bias, drift and noise, ADC
 rounding). Per event class, ``--runs`` runs (seeds ``S``, ``S + 1``, ...), each with one
 event at a random time (uniform in :data:`INJECT_WINDOW_S`, while driving) and a random
@@ -93,15 +94,17 @@ PERIOD_NS = 10_000_000
 SCENARIO = Scenario.model_validate(
     {
         "name": "diagnosis_drive",
-        "description": "straights, a left and a right turn, speed changes and a stop",
+        "description": "14 s of motion to learn what is normal (straight, a left turn, a "
+        "speed change), then the test part: a right turn, a straight, a stop, a slow turn",
         "rest_s": 2.0,
-        "drive_s": 6.0,
+        "drive_s": 5.0,
         "speed_mps": 1.0,
         "steering_deg": 0.0,
         "segments": [
-            {"duration_s": 6.0, "speed_mps": 1.0, "steering_deg": 10.0},
-            {"duration_s": 5.0, "speed_mps": 1.3, "steering_deg": 0.0},
+            {"duration_s": 5.0, "speed_mps": 1.0, "steering_deg": 10.0},
+            {"duration_s": 4.0, "speed_mps": 1.3, "steering_deg": 0.0},
             {"duration_s": 6.0, "speed_mps": 1.0, "steering_deg": -8.0},
+            {"duration_s": 5.0, "speed_mps": 1.0, "steering_deg": 0.0},
             {"stop_s": 2.0},
             {"duration_s": 5.0, "speed_mps": 0.8, "steering_deg": 5.0},
         ],
@@ -109,8 +112,10 @@ SCENARIO = Scenario.model_validate(
         "start_heading_deg": 90.0,
     }
 )
-INJECT_WINDOW_S = (4.0, 21.0)
-"""events start while driving (after the first ramp, 4 s before the stop)"""
+INJECT_WINDOW_S = (16.0, 25.0)
+"""events start while driving in the test part: after the 14 s of motion the alarm
+statistics learn from before they are armed (``alarm_arm_updates``: 10 s of motion), and
+at least 2 s before the stop's ramp"""
 GRACE_S = {
     "default": 2.0,
     "gyro_bias_step": 5.0,
@@ -219,7 +224,7 @@ def draw_event(kind: str, rng: np.random.Generator) -> Event | None:
         return Event(kind, component, t0, t1, 0.0, code, (fault,), {"role": role})
     if kind == "tyre_deflation":
         loss = float(rng.uniform(0.01, 0.03))
-        t0 = float(rng.uniform(INJECT_WINDOW_S[0], INJECT_WINDOW_S[0] + 4.0))
+        t0 = float(rng.uniform(INJECT_WINDOW_S[0], INJECT_WINDOW_S[0] + 3.0))
         return Event(kind, wheel, t0, t0 + float(rng.uniform(5.0, 15.0)), 100 * loss, "%")
     raise ValueError(f"unknown event class {kind!r}")
 

@@ -14,23 +14,76 @@ Three detectors, all fed by the error-model filter's own innovations:
   compensated gyro rate is small.
 
 Every detection is a :class:`ChangeEvent` with a start, an end and a cause.
+
+**The gate is not the alarm** (issue 18). The gate decides which updates are fused and
+when the encoders are de-weighted: it must react to anything unusual, and at
+``gate_probability`` 0.999 it rejects about 0.6 clean updates a minute at 10 Hz even for a
+perfectly consistent filter. That is the filter's robustness, not something to page an
+operator for, so it stays internal. What is *reported* is decided by
+:func:`alarm_step`, a separate test with a stated false-alarm rate on the same
+innovations:
+
+- The rate: ``alarm_rate_per_min`` false alarms per minute per test on normal data, so
+  per update a probability alpha = rate x update period / 60 s (0.02/min at 10 Hz:
+  alpha = 3.3e-5; the tests below together stay under issue 18's 0.1/min).
+- What is normal is the vehicle's, learnt online from its own updates in motion
+  (:class:`AlarmStatistics`), not the filter's noise model: on the virtual robot the
+  filter's heading model is ~15x too cautious (mean NIS 0.07), on the Husky and the RAV4
+  the innovations are heavy-tailed (a skid-steer's scrub, a road joint shaking both
+  wheel-speed signals: 2-5 % of updates beyond the 0.99 chi-square quantile instead of
+  1 %, reaching NIS 150-570). The statistics: the mean NIS of normal updates ``m`` (1 for a
+  consistent Gaussian filter; learnt from the values winsorised at ``u m``, so that a
+  spike cannot inflate it), the rate ``lam`` at which NIS exceeds ``u m`` (``u`` the
+  chi-square(1) 0.99 quantile), and the tail index ``xi`` of those exceedances (their mean
+  log excess ln(NIS / (u m)), the Hill estimator of a Pareto tail; alarms enter censored
+  at the threshold, the maximum-likelihood form). The alarm threshold on NIS is the level
+  that tail crosses at alpha: ``t = u m (lam / alpha)^xi``. The priors are the consistent
+  filter's chi-square (m = 1, lam = 0.01, and xi such that t is the chi-square(1)
+  quantile at 1 - alpha: 17.2 at 10 Hz), so with no evidence the test is the NIS
+  against its chi-square at the stated probability.
+- Sustained changes: a two-sided CUSUM on the normalised innovation nu / sqrt(m S),
+  clipped at +-3 (a Huber residual: one heavy-tailed update cannot fire it), drift
+  ``k`` = 0.5, and the threshold ``h`` whose two-sided average run length (Siegmund's
+  approximation for unit-variance residuals) is 1 / alpha updates
+  (:func:`cusum_threshold_for_run_length`). A suboptimal filter's innovations are not
+  white (the robot's, ~15x over-modelled, have a lag-1 correlation rho of ~0.5), and a
+  CUSUM on correlated residuals drifts: each residual is divided by the square root of
+  its long-run variance factor (1 + rho) / (1 - rho) (AR(1)), rho learnt online.
+- Until the statistics have learnt from ``alarm_arm_updates`` updates in motion (the
+  time to learn ``m`` and the tail's first exceedances) the transient test holds the
+  prior's scale (m = 1) with the heaviest tail posd has met on a real vehicle,
+  ``WARM_UP_TAIL_INDEX`` (Hill estimates of whole drives: the Husky 0.73, the RAV4 0.79):
+  t = u (0.01 / alpha)^0.8, 636 at 10 Hz. Early changes beyond any vehicle's normal (an
+  encoder that stops, a wheel spinning 20 %) are still reported; the CUSUM runs on the
+  filter's own innovation variance (or the learnt one where larger).
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, replace
-from typing import Any
+from functools import lru_cache
+from typing import Any, NamedTuple
+
+from scipy.stats import chi2
 
 
 @dataclass(frozen=True, slots=True)
 class ChangeEvent:
     """A detected change: ``end_ns`` is None while it lasts.
 
-    cause: ``wheel_slip`` (a transient heading disagreement between wheels and gyro,
-        also bumps), ``sustained_wheel_slip`` (CUSUM), ``accelerometer_fault``,
+    cause: ``wheel_slip`` (one wheel's travel jumped against the gyro: a slip burst, a
+        bump, a small counter jump), ``encoder_stopped`` (a wheel reads no motion while
+        the other and the gyro move), ``sustained_wheel_slip`` (CUSUM: a tyre losing
+        radius, a wheel slipping for long), ``gyro_bias_change``, ``gyro_frozen``,
         ``zero_velocity`` (the robot stands still), ``wheels_invalid``, ...
     source: the aid whose innovations showed it.
-    detail: a human-readable note (sign, size of the innovation, wheel suspected).
+    detail: what happened in words: the component, the size, the evidence (which
+        innovations, which test and its threshold).
+    component: what is at fault: ``left_wheel``, ``right_wheel``, ``gyro``,
+        ``accelerometer``, ``wheels``, or "" when the event names none.
+    size, unit: how large (e.g. 7.5 "%" of the wheel's travel; 0.012 "rad"); 0 and ""
+        when not measured.
     """
 
     cause: str
@@ -38,6 +91,9 @@ class ChangeEvent:
     start_ns: int
     end_ns: int | None
     detail: str
+    component: str = ""
+    size: float = 0.0
+    unit: str = ""
 
     def to_dict(self) -> dict[str, Any]:
         return {
@@ -46,6 +102,9 @@ class ChangeEvent:
             "start_ns": self.start_ns,
             "end_ns": self.end_ns,
             "detail": self.detail,
+            "component": self.component,
+            "size": self.size,
+            "unit": self.unit,
         }
 
 
@@ -83,12 +142,19 @@ class OpenEvents:
         return None
 
     def open(
-        self, cause: str, source: str, t_ns: int, detail: str
+        self,
+        cause: str,
+        source: str,
+        t_ns: int,
+        detail: str,
+        component: str = "",
+        size: float = 0.0,
+        unit: str = "",
     ) -> tuple[OpenEvents, ChangeEvent | None]:
         """Open an event of ``cause`` unless one is open; return it when new."""
         if self.get(cause) is not None:
             return self, None
-        event = ChangeEvent(cause, source, t_ns, None, detail)
+        event = ChangeEvent(cause, source, t_ns, None, detail, component, size, unit)
         return OpenEvents((*self.events, event)), event
 
     def close(self, cause: str, t_ns: int) -> tuple[OpenEvents, ChangeEvent | None]:
@@ -98,3 +164,200 @@ class OpenEvents:
             return self, None
         remaining = tuple(e for e in self.events if e.cause != cause)
         return OpenEvents(remaining), replace(event, end_ns=t_ns)
+
+
+# --- the alarm tests (see the module doc) ----------------------------------------------------
+
+EXCEEDANCE_PROBABILITY = 0.01
+"""the level u of the tail model: the chi-square(1) quantile at 0.99 (times m)"""
+CUSUM_DRIFT_K = 0.5
+"""CUSUM allowance, sigma: half of a one-sigma shift, the classical choice"""
+CUSUM_CLIP = 3.0
+"""each normalised residual is clipped at +-3 sigma before it enters the CUSUM"""
+WARM_UP_TAIL_INDEX = 0.8
+"""xi of the warm-up threshold (see the module doc)"""
+_PRIOR_UPDATES = 20.0  # weight of the priors, in updates (m) ...
+_PRIOR_TAIL_UPDATES = 100.0  # ... in updates (lam: one prior exceedance at 0.01) ...
+_PRIOR_EXCEEDANCES = 5.0  # ... and in exceedances (xi)
+
+
+@lru_cache(maxsize=16)
+def exceedance_level() -> float:
+    """u: the chi-square(1) quantile at 1 - EXCEEDANCE_PROBABILITY (6.63)."""
+    return float(chi2.ppf(1.0 - EXCEEDANCE_PROBABILITY, 1))
+
+
+@lru_cache(maxsize=1)
+def winsorised_mean() -> float:
+    """E[min(X, u)] of X chi-square(1): the mean NIS of a consistent filter with every
+    value above the 0.99 level counted at that level (0.977); ``m`` is learnt from such
+    winsorised values divided by it, so one spike moves it by at most ~u / n."""
+    u = exceedance_level()
+    return float(chi2.cdf(u, 3) + u * chi2.sf(u, 1))
+
+
+@lru_cache(maxsize=16)
+def prior_tail_index(alpha: float) -> float:
+    """xi of the prior: the Pareto tail through (u, 0.01) that crosses alpha at the
+    chi-square(1) quantile at 1 - alpha, so that the prior threshold is exactly that
+    quantile."""
+    u = exceedance_level()
+    return math.log(chi2_level(alpha) / u) / math.log(EXCEEDANCE_PROBABILITY / alpha)
+
+
+@lru_cache(maxsize=16)
+def chi2_level(alpha: float) -> float:
+    """The chi-square(1) quantile at 1 - alpha (17.2 for alpha = 3.3e-5)."""
+    return float(chi2.isf(alpha, 1))
+
+
+def siegmund_run_length(h: float, k: float) -> float:
+    """Average run length of a two-sided CUSUM (g+ and g- with allowance k, threshold h)
+    on unit-variance Gaussian residuals without change: Siegmund's approximation for one
+    side, ARL1 = (exp(2 k b) - 2 k b - 1) / (2 k^2) with b = h + 1.166, and 1 / ARL =
+    2 / ARL1 for the two sides."""
+    b = h + 1.166
+    one_side = (math.exp(2.0 * k * b) - 2.0 * k * b - 1.0) / (2.0 * k * k)
+    return 0.5 * one_side
+
+
+@lru_cache(maxsize=16)
+def cusum_threshold_for_run_length(run_length: float, k: float = CUSUM_DRIFT_K) -> float:
+    """The CUSUM threshold h (sigma) whose two-sided average run length is
+    ``run_length`` updates (:func:`siegmund_run_length` solved by bisection)."""
+    lo, hi = 0.0, 200.0
+    for _ in range(100):
+        mid = 0.5 * (lo + hi)
+        if siegmund_run_length(mid, k) < run_length:
+            lo = mid
+        else:
+            hi = mid
+    return 0.5 * (lo + hi)
+
+
+class AlarmStatistics(NamedTuple):
+    """What the alarm tests of one source have learnt (see the module doc); immutable."""
+
+    updates: int = 0  # updates in motion learnt from
+    exceedances: float = 0.0  # exceedances of u m learnt from (their count)
+    scale: float = 1.0  # m: mean NIS of normal updates (winsorised at the threshold)
+    exceed_rate: float = EXCEEDANCE_PROBABILITY  # lam: P(NIS > u m)
+    log_excess: float = 0.0  # EW mean of min(ln(NIS / u m), ln(t / u m)) over exceedances
+    uncensored: float = 1.0  # EW fraction of exceedances below the threshold
+    positive: float = 0.0  # CUSUM g+ / g-, sigma
+    negative: float = 0.0
+    primed: bool = False  # log_excess holds the prior
+    along_variance: float = math.nan  # the caller's own evidence: its learnt spread
+    last_residual: float = 0.0  # the previous clipped residual (for the lag-1 correlation)
+    residual_power: float = 1.0  # EW mean of clipped r^2 ...
+    residual_lag1: float = 0.0  # ... and of r_t r_(t-1)
+
+
+class AlarmVerdict(NamedTuple):
+    """One update's result: ``transient`` (NIS beyond the threshold), ``sustained`` (the
+    CUSUM crossed h; it restarts), the threshold used and the normalised residual."""
+
+    transient: bool
+    sustained: bool
+    threshold: float
+    residual: float
+    cusum_positive: float
+    cusum_negative: float
+
+
+def alarm_threshold(stats: AlarmStatistics, alpha: float) -> float:
+    """t = u m (lam / alpha)^xi, at least the scaled chi-square(1) quantile at 1 - alpha
+    (never a threshold below a consistent filter's)."""
+    u = exceedance_level()
+    xi = stats.log_excess / stats.uncensored if stats.primed else prior_tail_index(alpha)
+    ratio = max(stats.exceed_rate / alpha, 1.0)
+    level = u * stats.scale
+    tail: float = level * ratio**xi
+    return max(tail, stats.scale * chi2_level(alpha))
+
+
+def alarm_step(
+    stats: AlarmStatistics,
+    nis: float,
+    innovation: float,
+    innovation_variance: float,
+    alpha: float,
+    *,
+    learn: bool,
+    arm_updates: int,
+    memory_updates: int,
+) -> tuple[AlarmStatistics, AlarmVerdict]:
+    """One update through the alarm tests of a source; ``learn``: the update is in
+    motion with valid sensors (the statistics learn from it, and the tests may fire).
+
+    alpha: the per-update false-alarm probability of each test. memory_updates: the
+    statistics' memory (a plain mean until then). arm_updates: updates learnt from before
+    the tests may fire."""
+    threshold = alarm_threshold(stats, alpha)
+    residual = innovation / math.sqrt(stats.scale * innovation_variance)
+    if not learn:
+        return stats, AlarmVerdict(
+            False, False, threshold, residual, stats.positive, stats.negative
+        )
+    armed = stats.updates >= arm_updates
+    cusum_residual = residual
+    if not armed:
+        ratio = EXCEEDANCE_PROBABILITY / alpha
+        threshold = max(threshold, exceedance_level() * ratio**WARM_UP_TAIL_INDEX)
+        # the CUSUM against the filter's own innovation variance, or the learnt one
+        # when that is larger (never more sensitive than a consistent filter's)
+        cusum_residual = innovation / math.sqrt(max(stats.scale, 1.0) * innovation_variance)
+    transient = nis > threshold
+    clipped = min(max(cusum_residual, -CUSUM_CLIP), CUSUM_CLIP)
+    rho = min(max(stats.residual_lag1 / stats.residual_power, 0.0), 0.95)
+    white = clipped / math.sqrt((1.0 + rho) / (1.0 - rho))
+    h = cusum_threshold_for_run_length(1.0 / alpha)
+    pos = max(0.0, stats.positive + white - CUSUM_DRIFT_K)
+    neg = max(0.0, stats.negative - white - CUSUM_DRIFT_K)
+    sustained = pos > h or neg > h
+    shown = (pos, neg)
+    if sustained:
+        pos = neg = 0.0
+    # learn what is normal (an alarm enters censored at the threshold); not while the
+    # CUSUM is climbing (beyond a quarter of h): a drift being tested is no sample of the
+    # normal scale or correlation (learnt from, it would hide itself)
+    n = stats.updates + 1
+    climbing = max(stats.positive, stats.negative) > h / 4.0
+    w = 0.0 if climbing else 1.0 / min(float(memory_updates), _PRIOR_UPDATES + n)
+    w_rho = 0.0 if climbing else 1.0 / min(float(memory_updates), _PRIOR_TAIL_UPDATES + n)
+    w_rate = 1.0 / min(float(memory_updates), _PRIOR_TAIL_UPDATES + n)
+    u_level = exceedance_level() * stats.scale
+    scale = stats.scale + w * (min(nis, u_level) / winsorised_mean() - stats.scale)
+    exceeded = nis > u_level
+    rate = stats.exceed_rate + w_rate * ((1.0 if exceeded else 0.0) - stats.exceed_rate)
+    log_excess, uncensored, primed = stats.log_excess, stats.uncensored, stats.primed
+    exceedances = stats.exceedances
+    if not primed:
+        log_excess, uncensored, primed = prior_tail_index(alpha), 1.0, True
+    if exceeded:
+        exceedances += 1.0
+        w_tail = 1.0 / min(float(memory_updates), _PRIOR_EXCEEDANCES + exceedances)
+        excess = math.log(min(nis, threshold) / u_level)
+        log_excess += w_tail * (excess - log_excess)
+        uncensored += w_tail * ((0.0 if nis > threshold else 1.0) - uncensored)
+        uncensored = max(uncensored, 1.0 / (_PRIOR_EXCEEDANCES + exceedances))
+    power, lag1 = stats.residual_power, stats.residual_lag1
+    if not transient:  # (an alarm's residual is no sample of the normal correlation)
+        power += w_rho * (clipped * clipped - power)
+        lag1 += w_rho * (clipped * stats.last_residual - lag1)
+    new = AlarmStatistics(
+        n,
+        exceedances,
+        scale,
+        rate,
+        log_excess,
+        uncensored,
+        pos,
+        neg,
+        primed,
+        stats.along_variance,
+        clipped,
+        power,
+        lag1,
+    )
+    return new, AlarmVerdict(transient, sustained, threshold, residual, *shown)

@@ -55,7 +55,14 @@ from numpy.typing import NDArray
 from pydantic import BaseModel, ConfigDict, Field
 
 from fusion import kalman, plausibility
-from fusion.change_detection import ChangeEvent, CusumState, OpenEvents, cusum_step
+from fusion.change_detection import (
+    AlarmStatistics,
+    ChangeEvent,
+    CusumState,
+    OpenEvents,
+    alarm_step,
+    cusum_step,
+)
 from fusion.errors import InvalidInputError
 from fusion.kalman import UpdateStatus
 from fusion.models import STATE_NAMES
@@ -399,6 +406,32 @@ class ErrorModelParams(BaseModel):
     cusum_threshold_h: float = Field(
         12.0, gt=0.0, le=1e6, allow_inf_nan=False, description="at most 1e6"
     )
+    # alarms (what is reported; the gate and the CUSUM above only steer the fusion)
+    alarm_rate_per_min: float = Field(
+        0.02,
+        gt=0.0,
+        le=60.0,
+        allow_inf_nan=False,
+        description="false alarms per minute of each alarm test on normal data (issue 18: "
+        "at most 0.1 per minute in all; the few tests of Eq. 11 at 0.02 each stay under it); "
+        "per update alpha = rate x update_period_s / 60 s; see fusion.change_detection; at "
+        "most 60 (one a second)",
+    )
+    alarm_arm_updates: int = Field(
+        100,
+        ge=0,
+        le=1_000_000,
+        description="Eq. 11 updates in motion the alarm statistics learn from before they "
+        "may fire (100 = 10 s of motion, as heading_noise_adaptation_updates: the time to "
+        "learn the innovations' scale and the first of their tail); at most 10^6",
+    )
+    alarm_memory_updates: int = Field(
+        3000,
+        ge=10,
+        le=10_000_000,
+        description="memory of the alarm statistics, in updates (3000 = 5 min of motion: "
+        "long enough to hold a few tens of tail exceedances at 1 %); at most 10^7",
+    )
 
 
 class Calibration(NamedTuple):
@@ -447,6 +480,32 @@ class PeriodAccumulator(NamedTuple):
     lateral_ticks: int = 0
     accel_ticks: int = 0
     gyro_ticks: int = 0
+
+
+class AlarmEvidence(NamedTuple):
+    """What the alarms need beyond Eq. 11's innovation, summed per tick over the update
+    period (the three run counters carry over periods), see :func:`_heading_alarm`."""
+
+    travel_left_m: float = 0.0  # |raw wheel increments|, m
+    travel_right_m: float = 0.0
+    along_m: float = 0.0  # the wheels' mean travel less the accelerometer speed's, m
+    along_ticks: int = 0
+    vote_ticks: int = 0  # steady ticks in motion with every sensor valid
+    vote_gyro_rps: float = 0.0  # sum of (gyro - a_y / v), rad/s
+    vote_wheels_rps: float = 0.0  # sum of (wheels' turn rate - a_y / v), rad/s
+    left_still_ticks: int = 0  # ticks in a row the left wheel read no motion, the right did
+    right_still_ticks: int = 0
+    gyro_frozen_ticks: int = 0  # ticks in a row the gyro value did not move
+    last_yaw_rate: float = math.nan  # the last valid frame's (prefiltered) yaw rate, rad/s
+
+    def next_period(self) -> AlarmEvidence:
+        """The run counters only (a new update period)."""
+        return AlarmEvidence(
+            left_still_ticks=self.left_still_ticks,
+            right_still_ticks=self.right_still_ticks,
+            gyro_frozen_ticks=self.gyro_frozen_ticks,
+            last_yaw_rate=self.last_yaw_rate,
+        )
 
 
 class RestAccumulator(NamedTuple):
@@ -504,6 +563,12 @@ class FilterState(NamedTuple):
     rest: RestAccumulator = _NO_REST  # quiet ticks awaiting the zero-velocity update
     held_left_m: float = 0.0  # the last tick at rest's wheel travel, held back, m
     held_right_m: float = 0.0
+    # the gate's verdicts (wheel_slip, sustained_wheel_slip, gyro_bias_change): internal,
+    # they steer the de-weighting; what is reported is the alarm's (open_events)
+    suspicion: OpenEvents = OpenEvents()
+    heading_alarm: AlarmStatistics = AlarmStatistics()
+    alarm_clear: int = 0  # Eq. 11 updates in a row without an alarm
+    alarm_evidence: AlarmEvidence = AlarmEvidence()
 
 
 class FusionOutput(NamedTuple):
@@ -1102,9 +1167,11 @@ def step(
         # A filter started on a moving vehicle: the accelerometer's speed starts from the
         # first tick's wheel speed (0 for a robot that starts at rest), not from zero.
         solutions = solutions._replace(v_a=speed)
+    v_a_before = solutions.v_a
     solutions = propagate_solutions(
         solutions, geometry, dt, d_left, d_right, track, yaw_rate, accel_x
     )
+    v_a_mid = 0.5 * (v_a_before + solutions.v_a)
 
     # --- accumulate the averaged aids ---------------------------------------------------
     acc = state.period
@@ -1164,6 +1231,23 @@ def step(
 
     cusum = state.cusum
     clear_streak = state.clear_streak
+    suspicion = state.suspicion
+    heading_alarm = state.heading_alarm
+    alarm_clear = state.alarm_clear
+    evidence = _alarm_evidence(
+        state.alarm_evidence,
+        frame,
+        params,
+        wheels_ok,
+        gyro_ok,
+        accel_ok,
+        d_left,
+        d_right,
+        track,
+        v_a_mid,
+        watch,
+        state.plausibility,
+    )
     heading_noise_scale = state.heading_noise_scale
     turn_noise_scale = state.turn_noise_scale
     heading_noise_updates = state.heading_noise_updates
@@ -1178,7 +1262,7 @@ def step(
             new_cal,
             P,
             statuses,
-            open_events,
+            suspicion,
             cusum,
             clear_streak,
         ) = _update_and_feed_back(
@@ -1196,13 +1280,36 @@ def step(
             accel_ok,
             at_rest,
             deweighted,
-            open_events,
+            suspicion,
             cusum,
             clear_streak,
-            events,
+            [],  # the gate's own verdicts are not reported
             rest if fuse_rest else None,
             watch,
         )
+        for st in statuses:
+            if st.source == "odometry_gyro_heading":
+                learn = (
+                    wheels_ok
+                    and gyro_ok
+                    and not at_rest
+                    and acc.rest_ticks == 0
+                    and abs(speed) > params.rest_speed_mps
+                )
+                open_events, heading_alarm, alarm_clear = _heading_alarm(
+                    consts,
+                    st,
+                    heading_alarm,
+                    alarm_clear,
+                    open_events,
+                    events,
+                    acc,
+                    track,
+                    learn,
+                    evidence,
+                    watch,
+                )
+        evidence = evidence.next_period()
         if fuse_rest:
             rest = _NO_REST
         if (
@@ -1229,7 +1336,7 @@ def step(
                     )
                     heading_noise_updates += 1
         acc = _EMPTY_PERIOD
-        wheel_event_open = _wheel_event_open(open_events) if statuses else state.wheel_event_open
+        wheel_event_open = _wheel_event_open(suspicion) if statuses else state.wheel_event_open
 
     heading_delay_s = consts.gyro_lead_s
     new_state = FilterState(
@@ -1264,6 +1371,10 @@ def step(
         rest,
         held_left,
         held_right,
+        suspicion,
+        heading_alarm,
+        alarm_clear,
+        evidence,
     )
     pose = Pose2D(
         frame.t_ns, solutions.x_e, solutions.y_e, solutions.theta_g + yaw_rate * heading_delay_s
@@ -1351,6 +1462,251 @@ _WHEEL_CAUSES = ("wheel_slip", "sustained_wheel_slip")
 def _wheel_event_open(open_events: OpenEvents) -> bool:
     """A wheel_slip or sustained_wheel_slip event is open."""
     return any(event.cause in _WHEEL_CAUSES for event in open_events.events)
+
+
+_ALARM_CAUSES = (
+    "wheel_slip",
+    "encoder_stopped",
+    "sustained_wheel_slip",
+    "gyro_bias_change",
+)
+_HEADING_SOURCE = "odometry_gyro_heading"
+_FROZEN_TICKS = 5  # ticks in a row: a frozen code, the prefilter settled on it
+_PERIOD_VOTE_MIN_RPS = 0.03
+"""a period's vote (the mean of a_y / v over 0.1 s against the gyro and the wheels) names
+a sensor only beyond 0.03 rad/s: three times the noise of that mean at 1 m/s (the 10-bit
+accelerometer's 3.9 mg code, 1 mg of noise, ~0.01 m/s^2 over ten ticks)"""
+_ALONG_SIGMAS = 3.0  # the wheels' travel against the accelerometer's names ahead/behind
+
+
+def _alarm_evidence(
+    ev: AlarmEvidence,
+    frame: SensorFrame,
+    params: ErrorModelParams,
+    wheels_ok: bool,
+    gyro_ok: bool,
+    accel_ok: bool,
+    d_left: float,
+    d_right: float,
+    track: float,
+    v_a_mid: float,
+    watch: plausibility.PlausibilityState,
+    previous: plausibility.PlausibilityState,
+) -> AlarmEvidence:
+    """One tick's evidence for :func:`_heading_alarm` (raw values where the plausibility
+    monitor's averages are raw, so that they compare)."""
+    dt = frame.dt_s
+    resolution = params.wheel_resolution_m
+    travel_left, travel_right = ev.travel_left_m, ev.travel_right_m
+    along, along_ticks = ev.along_m, ev.along_ticks
+    left_still = right_still = 0
+    if wheels_ok:
+        raw_left, raw_right = abs(frame.d_left_m), abs(frame.d_right_m)
+        travel_left += raw_left
+        travel_right += raw_right
+        quiet, moving = 1.5 * resolution, 5.0 * resolution
+        left_still = ev.left_still_ticks + 1 if raw_left <= quiet and raw_right > moving else 0
+        right_still = ev.right_still_ticks + 1 if raw_right <= quiet and raw_left > moving else 0
+        if accel_ok:
+            along += 0.5 * (d_left + d_right) - v_a_mid * dt
+            along_ticks += 1
+    frozen = 0
+    if gyro_ok:
+        change = abs(frame.yaw_rate_rps - ev.last_yaw_rate)
+        frozen = ev.gyro_frozen_ticks + 1 if change < 0.01 * params.gyro_resolution_rps else 0
+    vote_ticks, vote_gyro, vote_wheels = ev.vote_ticks, ev.vote_gyro_rps, ev.vote_wheels_rps
+    speed_lp = watch.speed_lp_mps
+    if (
+        wheels_ok
+        and gyro_ok
+        and accel_ok
+        and math.isfinite(previous.speed_lp_mps)
+        and abs(speed_lp) >= plausibility.VOTE_MIN_SPEED_MPS
+        and abs(speed_lp - previous.speed_lp_mps) < plausibility.VOTE_STEADY_ACCEL_MPS2 * dt
+        and abs(watch.turn_rate_lp_rps - previous.turn_rate_lp_rps)
+        < plausibility.VOTE_STEADY_TURN_RPS2 * dt
+    ):
+        accel_rate = frame.accel_y_mps2 / speed_lp
+        vote_ticks += 1
+        vote_gyro += frame.yaw_rate_rps - accel_rate
+        vote_wheels += (frame.d_right_m - frame.d_left_m) / (track * dt) - accel_rate
+    return AlarmEvidence(
+        travel_left,
+        travel_right,
+        along,
+        along_ticks,
+        vote_ticks,
+        vote_gyro,
+        vote_wheels,
+        left_still,
+        right_still,
+        frozen,
+        frame.yaw_rate_rps if gyro_ok else ev.last_yaw_rate,
+    )
+
+
+def _period_vote(
+    evidence: AlarmEvidence, watch: plausibility.PlausibilityState | None, period_ticks: int
+) -> tuple[str | None, float, str]:
+    """Which of the gyro and the wheels moved this period against the lateral
+    accelerometer's a_y / v (the period's mean less the monitor's 20 s average, in which
+    the sensors' constant biases cancel): ("gyro" | "wheels" | None, how far it moved in
+    rad/s, the evidence in words)."""
+    if (
+        watch is None
+        or watch.vote_motion_s < plausibility.VOTE_READY_S
+        or evidence.vote_ticks < max(1, period_ticks // 2)
+    ):
+        return None, 0.0, ""
+    n = evidence.vote_ticks
+    moved_gyro = evidence.vote_gyro_rps / n - watch.gyro_vote_slow_rps
+    moved_wheels = evidence.vote_wheels_rps / n - watch.wheels_vote_slow_rps
+    words = (
+        f"against the lateral accelerometer's a_y/v over this period the gyro moved "
+        f"{math.degrees(moved_gyro):+.2f} deg/s, the wheels {math.degrees(moved_wheels):+.2f} deg/s"
+    )
+    bound = _PERIOD_VOTE_MIN_RPS
+    if abs(moved_gyro) > bound and abs(moved_gyro) > 2.0 * abs(moved_wheels):
+        return "gyro", moved_gyro, words
+    if abs(moved_wheels) > bound and abs(moved_wheels) > 2.0 * abs(moved_gyro):
+        return "wheels", moved_wheels, words
+    return None, 0.0, words
+
+
+def _heading_alarm(
+    consts: _TickConstants,
+    st: UpdateStatus,
+    stats: AlarmStatistics,
+    clear: int,
+    open_events: OpenEvents,
+    events: list[ChangeEvent],
+    acc: PeriodAccumulator,
+    track: float,
+    learn: bool,
+    evidence: AlarmEvidence,
+    watch: plausibility.PlausibilityState | None,
+) -> tuple[OpenEvents, AlarmStatistics, int]:
+    """The reported events of Eq. 11 (issue 18): the alarm tests of
+    :func:`fusion.change_detection.alarm_step` on this update's innovation, and, when one
+    fires, what is at fault, how much, and the evidence. Appends to ``events``.
+
+    Which component, in this order: a wheel that read no motion on its last ticks while the
+    other moved (``encoder_stopped``); the sensor that this period's vote against the
+    lateral accelerometer names (:func:`_period_vote`), then, for a sustained change, the
+    monitor's 1 s vote (:func:`fusion.plausibility.heading_drift_culprit`): the gyro is a
+    ``gyro_bias_change`` (its text says when the gyro's value has not moved for
+    ``_FROZEN_TICKS`` ticks: frozen, or dead); else the wheels (``wheel_slip``, or
+    ``sustained_wheel_slip`` from the CUSUM). A heading disagreement says that one wheel ran
+    ahead *or* the other behind: the wheels' mean travel against the accelerometer's speed
+    over the period tells which when it is beyond 3 sigma of its learnt normal spread
+    (ahead: the wheels read more); else the wheel ahead is named (a wheel spinning on its
+    drive or a tyre losing radius reads more than it rolls), with the other reading in the
+    text. An event ends after ``event_clear_updates`` updates in motion without an alarm (an
+    encoder_stopped event only once both wheels read motion again)."""
+    params = consts.params
+    period_s = consts.period_ticks * consts.dt
+    alpha = params.alarm_rate_per_min * period_s / 60.0
+    nu = st.innovation[0]
+    stats, verdict = alarm_step(
+        stats,
+        st.nis,
+        nu,
+        st.innovation_variance[0],
+        alpha,
+        learn=learn,
+        arm_updates=params.alarm_arm_updates,
+        memory_updates=params.alarm_memory_updates,
+    )
+    t_ns = st.t_ns
+    left_still = evidence.left_still_ticks > 0
+    right_still = evidence.right_still_ticks > 0
+    along = evidence.along_m if evidence.along_ticks == consts.period_ticks else math.nan
+    alarm = verdict.transient or verdict.sustained
+    if learn and not alarm and math.isfinite(along):
+        n = min(float(params.alarm_memory_updates), 10.0 + stats.updates)
+        var = stats.along_variance
+        var = along * along if not math.isfinite(var) else var + (along * along - var) / n
+        stats = stats._replace(along_variance=var)
+    if not alarm:
+        if not learn:
+            return open_events, stats, clear
+        clear += 1
+        if clear >= params.event_clear_updates:
+            for cause in _ALARM_CAUSES:
+                if cause == "encoder_stopped" and (left_still or right_still):
+                    continue
+                open_events, ev = open_events.close(cause, t_ns)
+                if ev is not None:
+                    events.append(ev)
+        return open_events, stats, clear
+    clear = 0
+    if verdict.transient:
+        test = f"NIS {st.nis:.1f} above the alarm threshold {verdict.threshold:.1f}"
+    else:
+        test = (
+            f"CUSUM +{verdict.cusum_positive:.1f}/-{verdict.cusum_negative:.1f} sigma of "
+            "the innovations' learnt scale crossed its threshold"
+        )
+    proof = (
+        f"Eq. 11 heading innovation {nu:+.4f} rad, {test} ({params.alarm_rate_per_min:g} "
+        f"false alarms/min on normal data; learnt: mean NIS {stats.scale:.3g}, "
+        f"{100 * stats.exceed_rate:.1f} % beyond the 0.99 level)"
+    )
+    ahead, behind = ("right_wheel", "left_wheel") if nu > 0 else ("left_wheel", "right_wheel")
+    travel = {"left_wheel": evidence.travel_left_m, "right_wheel": evidence.travel_right_m}
+    resolution = params.wheel_resolution_m
+    extra_m = abs(nu) * track
+    vote, moved, vote_words = _period_vote(evidence, watch, consts.period_ticks)
+    if vote is None and verdict.sustained and watch is not None:
+        vote, moved, vote_words = plausibility.heading_drift_culprit(watch)
+    if (left_still and nu > 0) or (right_still and nu < 0):
+        component = "left_wheel" if left_still else "right_wheel"
+        other = "right_wheel" if left_still else "left_wheel"
+        cause, size, unit = "encoder_stopped", travel[other], "m"
+        ticks = evidence.left_still_ticks if left_still else evidence.right_still_ticks
+        what = (
+            f"the {component.replace('_', ' ')}: its encoder has read no motion for "
+            f"{ticks * consts.dt:.2f} s while the {other.replace('_', ' ')} travelled "
+            f"{size:.3f} m over the last {period_s:.2f} s and the gyro turned as if both rolled"
+        )
+    elif vote == "gyro":
+        cause, component = "gyro_bias_change", "gyro"
+        size, unit = math.degrees(moved), "deg/s"
+        what = f"the gyro: its rate moved {size:+.2f} deg/s ({vote_words})"
+        if evidence.gyro_frozen_ticks >= _FROZEN_TICKS:
+            what += (
+                f"; its value has not moved for {evidence.gyro_frozen_ticks * consts.dt:.2f} s"
+                " (frozen?)"
+            )
+    else:
+        cause = "wheel_slip" if verdict.transient else "sustained_wheel_slip"
+        sigma = math.sqrt(stats.along_variance) if math.isfinite(stats.along_variance) else 0.0
+        if math.isfinite(along) and sigma > 0.0 and abs(along) > _ALONG_SIGMAS * sigma:
+            component = ahead if along > 0.0 else behind
+            side = (
+                f"the wheels' mean travel {1000 * along:+.1f} mm against the accelerometer's "
+                f"(normal spread {1000 * sigma:.1f} mm) says "
+                + ("ahead" if along > 0.0 else "behind")
+            )
+        else:
+            component = ahead
+            side = f"or the {behind.replace('_', ' ')} as far behind"
+        size = 100.0 * extra_m / max(travel[component], resolution)
+        unit = "%"
+        kind = "slip or bump" if verdict.transient else "sustained slip or a tyre losing radius"
+        direction = "ahead of" if component == ahead else "behind"
+        what = (
+            f"the {component.replace('_', ' ')} ran {1000 * extra_m:.1f} mm ({size:.1f} % of "
+            f"its {100 * travel[component]:.1f} cm) {direction} the gyro's turn over the last "
+            f"{period_s:.2f} s ({kind}; {side})"
+            + (f"; {vote_words}" if vote_words else "")
+        )
+    open_events, ev = open_events.open(
+        cause, _HEADING_SOURCE, t_ns, f"{what}; {proof}", component, size, unit
+    )
+    if ev is not None:
+        events.append(ev)
+    return open_events, stats, clear
 
 
 def _update_and_feed_back(

@@ -14,8 +14,9 @@ Measured (and asserted, with the bound in parentheses):
 =====================  ==========================================  =========  ===========
 fault                  named in /diagnostics                       latency    end point
 =====================  ==========================================  =========  ===========
-encoder_stop left,     change "wheel_slip on odometry_gyro_heading  0.09 s     1.04 m
-  6-8 s                ... left behind" (+ sustained_wheel_slip)   (<= 0.2)   (<= 1.3)
+encoder_stop left,     change "encoder_stopped on odometry_gyro_   0.09 s     1.04 m
+  6-8 s                heading: the left wheel: its encoder has    (<= 0.2)   (<= 1.3)
+                       read no motion ..." (ends after 2.0 s)
 counter_jump right     "right_wheel (enc_rr) invalid: counter_jump" 0.00 s    0.019 m
   +400 counts                                                      (<= 0.02)  (no worse +2 cm)
 adc_stuck gyro at the  "yaw_rate (gyro_z) invalid: saturated"       0.00 s    0.020 m
@@ -25,10 +26,11 @@ adc_stuck accel_x at   "accel_x (accel_x) invalid: saturated"       0.00 s    0.
 adc_stuck gyro at      "yaw_rate (gyro_z) invalid: stuck" (the      0.51 s    0.33 m
   code 600, 6-8 s      channel's stuck_after_s = 0.5 s); no wheel   (<= 0.6)  (<= 0.5)
                        event before it
-gyro_bias_step         change "gyro_bias_change on                   1.79 s   0.41 m
-  +0.05 rad/s from 6 s odometry_gyro_heading ... the gyro" (Eq. 11's (<= 2.0)  (<= 0.5)
-                       CUSUM, the lateral accelerometer's vote;
-                       fusion.plausibility.heading_drift_culprit)
+gyro_bias_step         change "gyro_bias_change on                   1.5 s    0.41 m
+  +0.05 rad/s from 6 s odometry_gyro_heading: the gyro: its rate     (<= 2.0)  (<= 0.5)
+                       moved ..." (Eq. 11's alarm CUSUM, the lateral
+                       accelerometer's vote; fusion.plausibility.
+                       heading_drift_culprit)
 =====================  ==========================================  =========  ===========
 
 "Gracefully": the daemon never stops, every estimate stays finite, the samples of a
@@ -132,11 +134,15 @@ def test_no_fault_reference(runs) -> None:
 
 def test_encoder_stops_while_the_gyro_shows_motion(runs) -> None:
     run = runs("encoder_stop")
-    latency = run.first(lambda m: m.startswith("change detected: wheel_slip on odometry_gyro"))
+    latency = run.first(lambda m: m.startswith("change detected: encoder_stopped on odometry_gy"))
     assert latency <= 0.2
-    slip = next(m for _t, m in run.diagnostics() if "wheel_slip on" in m)
-    assert "left behind" in slip  # the stopped wheel is the left one
-    assert run.first(lambda m: m.startswith("change ended: wheel_slip")) <= 2.0 + 0.6
+    stop = next(m for _t, m in run.diagnostics() if "encoder_stopped on" in m)
+    assert "the left wheel: its encoder has read no motion" in stop  # the stopped one
+    assert "NIS" in stop and "alarm threshold" in stop  # the evidence
+    # no wheel-slip alarm besides it: the stop is one event, ended when the wheel turns
+    assert not [m for _t, m in run.diagnostics() if "wheel_slip on" in m]
+    ended = run.first(lambda m: m.startswith("change ended: encoder_stopped"))
+    assert 2.0 <= ended <= 2.0 + 0.6
     # the gyro showed motion all along: rate ~ v tan(phi) / L at 5 deg
     yaw = [s["yaw_rate_rps"] for s in run.back.decoded("/estimate/state")[600:800]]
     assert min(abs(r) for r in yaw) > 0.2
@@ -202,7 +208,8 @@ def test_gyro_bias_step_is_named_as_the_gyro_and_estimated(runs) -> None:
     latency = run.first(lambda m: m.startswith("change detected: gyro_bias_change"))
     assert latency <= 2.0
     named = [m for _t, m in run.diagnostics() if m.startswith("change detected: gyro_bias_c")]
-    assert "the gyro, against the lateral accelerometer" in named[0]
+    assert "gyro_bias_change on odometry_gyro_heading: the gyro: its rate moved" in named[0]
+    assert "against the lateral accelerometer" in named[0] and "CUSUM" in named[0]
     assert not [m for _t, m in run.diagnostics() if "wheel_slip" in m]
     before = run.back.decoded("/estimate/state")[590]["sensor_errors"]["gyro_bias_rps"]
     after = run.back.decoded("/estimate/state")[-1]["sensor_errors"]["gyro_bias_rps"]

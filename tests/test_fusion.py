@@ -239,8 +239,9 @@ def test_estimates_gyro_bias_at_rest_and_wheel_scale_difference_in_motion() -> N
 
 
 def test_bump_is_detected_as_an_event_and_rejected() -> None:
-    frames, truth = generate(Motion())
-    bump_at = 500  # 5 s: moving
+    # the alarms are armed after alarm_arm_updates (10 s) of motion: the bump comes later
+    frames, truth = generate(Motion(drive_s=14.0))
+    bump_at = 1400  # 14 s: 11.5 s of motion
     frames = list(frames)
     for k in range(bump_at, bump_at + 5):  # 5 mm extra on the left wheel over 50 ms
         frames[k] = replace(frames[k], d_left_m=frames[k].d_left_m + 0.001)
@@ -252,6 +253,8 @@ def test_bump_is_detected_as_an_event_and_rejected() -> None:
     slips = [e for e in f.all_events() if e.cause == "wheel_slip"]
     assert len(slips) == 1
     assert bump_at * DT_NS <= slips[0].start_ns <= (bump_at + 20) * DT_NS
+    assert slips[0].component == "left_wheel" and slips[0].unit == "%"
+    assert "left wheel ran" in slips[0].detail and "NIS" in slips[0].detail
     assert slips[0].end_ns is not None and slips[0].end_ns > slips[0].start_ns
     assert rejected and rejected[0].source == "odometry_gyro_heading"
     end = truth[-1]

@@ -1,0 +1,119 @@
+"""The alarm tests of fusion.change_detection have the false-alarm rate they state, and
+the simulator's injected events are caught and named (issue 18; bench.diagnosis measures
+it at scale)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from scipy.stats import chi2
+
+from fusion.change_detection import (
+    AlarmStatistics,
+    alarm_step,
+    alarm_threshold,
+    cusum_threshold_for_run_length,
+    siegmund_run_length,
+)
+
+
+def _alarms(innovations: np.ndarray, alpha: float, arm: int = 100) -> tuple[int, int, int]:
+    """(transient alarms, sustained alarms, armed updates) over unit-S innovations."""
+    stats = AlarmStatistics()
+    transient = sustained = armed = 0
+    for nu in innovations.tolist():
+        if stats.updates >= arm:
+            armed += 1
+        stats, verdict = alarm_step(
+            stats, nu * nu, nu, 1.0, alpha, learn=True, arm_updates=arm, memory_updates=3000
+        )
+        transient += verdict.transient
+        sustained += verdict.sustained
+    return transient, sustained, armed
+
+
+def test_prior_threshold_is_the_chi_square_quantile_at_the_stated_rate() -> None:
+    alpha = 0.02 * 0.1 / 60.0  # 0.02 alarms/min at 10 Hz updates
+    assert alarm_threshold(AlarmStatistics(), alpha) == pytest.approx(chi2.isf(alpha, 1))
+    assert alarm_threshold(AlarmStatistics(), alpha) == pytest.approx(17.2, abs=0.05)
+
+
+def test_cusum_threshold_gives_the_stated_run_length() -> None:
+    h = cusum_threshold_for_run_length(30000.0)
+    assert siegmund_run_length(h, 0.5) == pytest.approx(30000.0, rel=1e-6)
+    assert 8.0 < h < 10.0
+
+
+@pytest.mark.parametrize("sigma", [1.0, 0.25])
+def test_false_alarm_rate_on_white_innovations(sigma: float) -> None:
+    # a consistent filter (sigma 1) and one whose noise model is 16x too cautious in
+    # variance (sigma 0.25, like the virtual robot's heading aid): the same rate
+    alpha = 2e-3
+    nu = np.random.default_rng(7).standard_normal(60_000) * sigma
+    transient, sustained, armed = _alarms(nu, alpha)
+    expected = alpha * armed
+    assert 0.5 * expected <= transient <= 1.6 * expected, (transient, expected)
+    assert sustained <= 3.0 * expected  # Siegmund's ARL holds within its approximation
+
+
+def test_heavy_tailed_innovations_do_not_cry_wolf() -> None:
+    # Student-t with 3 degrees of freedom (a skid-steer's scrub, a road joint): a fixed
+    # chi-square threshold at alpha fires ~25x too often; the learnt tail keeps it near
+    alpha = 2e-3
+    nu = np.random.default_rng(3).standard_t(3, 60_000) / math.sqrt(3.0)
+    fixed = int(np.sum(nu[100:] ** 2 > chi2.isf(alpha, 1)))
+    transient, _sustained, armed = _alarms(nu, alpha)
+    assert fixed > 5 * alpha * armed
+    assert transient <= 2.5 * alpha * armed, (transient, alpha * armed, fixed)
+
+
+def test_a_step_is_caught_at_once_after_a_clean_start() -> None:
+    alpha = 0.02 * 0.1 / 60.0
+    nu = np.random.default_rng(1).standard_normal(400) * 0.25
+    nu[300] += 3.0  # a 12-sigma jump of the learnt scale (a slip burst on the robot)
+    stats = AlarmStatistics()
+    fired = []
+    for i, v in enumerate(nu.tolist()):
+        stats, verdict = alarm_step(
+            stats, v * v, v, 1.0, alpha, learn=True, arm_updates=100, memory_updates=3000
+        )
+        if verdict.transient:
+            fired.append(i)
+    assert fired == [300]
+
+
+@pytest.fixture(scope="module")
+def simulate():
+    from bench import diagnosis
+
+    def run(kind: str, seed: int) -> dict:
+        return diagnosis.simulate_case(kind, seed, np.random.default_rng([seed, 99]))
+
+    return run
+
+
+def test_clean_simulated_run_raises_no_alarm(simulate) -> None:
+    case = simulate("clean", 3)
+    assert case["alarms"] == []
+
+
+def test_slip_burst_is_caught_fast_and_the_wheel_named(simulate) -> None:
+    case = simulate("wheel_slip", 5)
+    event = case["event"]
+    assert case["latency_s"] is not None and case["latency_s"] <= 0.2
+    first = case["first_alarm"]
+    assert first["cause"] == "wheel_slip"
+    assert first["component"] == event["component"]
+    assert event["component"].replace("_", " ") in first["text"]
+    assert "% of its" in first["text"] and "NIS" in first["text"]
+    assert case["false_alarms"] == 0
+
+
+def test_encoder_stop_is_named_as_that_encoder(simulate) -> None:
+    case = simulate("encoder_stop", 2)
+    first = case["first_alarm"]
+    assert first is not None and first["cause"] == "encoder_stopped"
+    assert first["component"] == case["event"]["component"]
+    assert case["latency_s"] <= 0.2
