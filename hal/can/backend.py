@@ -313,7 +313,6 @@ class _MessageState:
     """Per-message decode state and the latest-value table entry."""
 
     name: str
-    frame_id: int
     bindings: list[_Binding]
     seq_signal: str | None
     seq_modulus: int
@@ -439,24 +438,22 @@ class CanBackend(Backend):
         self._states: dict[int, _MessageState] = {}
         self._channel_state: dict[str, tuple[_MessageState, _Binding]] = {}
         self._build_states()
-        self._heartbeat_id: int | None = None
-        heartbeat_ids: list[int] = []
-        if self.options.heartbeat_message is not None:
-            self._heartbeat_id = int(find_message(self.db, self.options.heartbeat_message).frame_id)
-            heartbeat_ids.append(self._heartbeat_id)
-        self._decoder = FrameDecoder(self.db, [*self._states, *heartbeat_ids])
+        options = self.options
+        heartbeat = options.heartbeat_message
+        message = None if heartbeat is None else find_message(self.db, heartbeat)
+        self._heartbeat_id = None if message is None else int(message.frame_id)
+        decoded_ids = [*self._states] if message is None else [*self._states, message.frame_id]
+        self._decoder = FrameDecoder(self.db, decoded_ids)
         self._heartbeat: dict[str, int] = {}
         self._heartbeat_ns: int | None = None
         self._state_names: dict[int, str] = {}
-        state_signal = self.options.heartbeat_state_signal
-        if state_signal is not None:
-            if self.options.heartbeat_message is None:
+        if options.heartbeat_state_signal is not None:
+            if message is None:
                 raise CanConfigError(
                     "hal.options.heartbeat_state_signal needs hal.options.heartbeat_message"
                 )
-            message = find_message(self.db, self.options.heartbeat_message)
-            choices: dict[Any, Any] = dict(find_signal(message, state_signal).choices or {})
-            self._state_names = {int(k): str(v) for k, v in choices.items()}
+            choices = find_signal(message, options.heartbeat_state_signal).choices or {}
+            self._state_names = {int(k): str(v) for k, v in dict(choices).items()}
         self._device_fault = ""
         self._opened_ns = 0
         self._wall = WallClock.capture()
@@ -574,7 +571,6 @@ class CanBackend(Backend):
             ts_modulus = 1 << int(ts.length)
         return _MessageState(
             name=spec.message,
-            frame_id=spec.frame_id,
             bindings=[],
             seq_signal=msg_options.sequence_signal,
             seq_modulus=seq_modulus,
@@ -679,10 +675,8 @@ class CanBackend(Backend):
         self._emulator_closers.clear()
 
     def _truth(self) -> Truth | None:
-        emulator = self._emulator
-        sample = None if emulator is None else emulator.last_sample
-        truth = getattr(sample, "truth", None)
-        return truth if isinstance(truth, Truth) else None
+        sample = None if self._emulator is None else self._emulator.last_sample
+        return None if sample is None else sample.truth
 
     def _start_replay(self, replay: CanReplayOptions) -> None:
         path = resolve_data_path(replay.log, "CAN log")

@@ -416,16 +416,13 @@ class BagStream:
     def fielddefs(self) -> Mapping[str, Any]:
         return self.reader.typestore.fielddefs
 
-    def topic_types(self) -> dict[str, str]:
-        """Every topic of the bag -> its message type."""
-        return {c.topic: c.msgtype for c in self.reader.connections}
-
     def msgtype_of(self, topic: str) -> str:
         """The message type of ``topic``; :class:`RosbagConfigError` when the bag has no
         such topic (the message lists the ones it has)."""
         types = {c.msgtype for c in self.reader.connections if c.topic == topic}
         if not types:
-            have = ", ".join(f"{t} ({m})" for t, m in sorted(self.topic_types().items()))
+            every = {c.topic: c.msgtype for c in self.reader.connections}
+            have = ", ".join(f"{t} ({m})" for t, m in sorted(every.items()))
             raise RosbagConfigError(f"ROS bag {self.path}: no topic {topic!r} (topics: {have})")
         if len(types) > 1:
             raise RosbagConfigError(

@@ -116,7 +116,12 @@ class VirtualBackend(Backend):
     def __init__(self, config: HalConfig) -> None:
         super().__init__(config)
         self.params = self._build_params()
-        self.scenario = self._pick_scenario()
+        scenario = self.options.scenario  # a name, or an inline table
+        self.scenario = (
+            scenario
+            if isinstance(scenario, Scenario)
+            else find_scenario(scenario, self.options.scenarios_file, "hal.options.scenario")
+        )
         self.robot: VirtualRobot | None = None
         self.reading: SimReading | None = None
         self.raw: dict[Role, int] = {}
@@ -160,12 +165,6 @@ class VirtualBackend(Backend):
         return validate_options(
             SimulatorParams, data, root="hal.options.params", what="simulator parameters"
         )
-
-    def _pick_scenario(self) -> Scenario:
-        opts = self.options
-        if isinstance(opts.scenario, Scenario):
-            return opts.scenario
-        return find_scenario(opts.scenario, opts.scenarios_file, "hal.options.scenario")
 
     # -- lifecycle -----------------------------------------------------------------------
 
