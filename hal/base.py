@@ -58,15 +58,11 @@ Calibration = CounterCalibration | LinearCalibration
 
 @dataclass(frozen=True, slots=True)
 class RawReading:
-    """What a backend's ``_read_raw`` returns.
-
-    value: the raw integer (unsigned count of the channel's bits; code).
-    t_ns: when it was taken (monotonic ns); for a held bus signal, when it was received.
-    reason: a backend-detected problem with an otherwise usable value (e.g.
-        :attr:`Reason.SEQUENCE_GAP`); the sample is then invalid with this reason, but a
-        counter value is still unwrapped (it is a real count).
-    detail: explanation for a non-OK reason.
-    """
+    """What a backend's ``_read_raw`` returns: the raw integer (a count of the channel's
+    bits, or a code), when it was taken (monotonic ns; a held bus signal: when received),
+    and a problem the backend found with an otherwise usable value (e.g.
+    :attr:`Reason.SEQUENCE_GAP`: the sample is invalid with it, but a counter value is still
+    unwrapped, being a real count) with its ``detail``."""
 
     value: int
     t_ns: int
@@ -486,11 +482,10 @@ class Backend(abc.ABC):
         return self._last_truth
 
     def replay_mode(self) -> Literal["lockstep", "timed"] | None:
-        """How this backend, as configured, replays a recording: ``"lockstep"`` (each read
-        delivers the recording up to the tick: an offline run, ended by the recording's
-        end, needs no duration), ``"timed"`` (at the recorded pace on the monotonic clock:
-        a real-time run only), or None (a live device or a simulator). Decided from the
-        options alone (before :meth:`open`)."""
+        """From the options alone: ``"lockstep"`` (each read delivers the recording up to
+        the tick: an offline run, ended by the recording's end), ``"timed"`` (at the
+        recorded pace on the monotonic clock: real time only), or None (a live device or a
+        simulator)."""
         return None
 
     def exhausted(self) -> bool:

@@ -9,6 +9,7 @@ as cantools' scaled decode, so the two agree exactly).
 
 from __future__ import annotations
 
+import contextlib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -68,19 +69,10 @@ def load_dbc(spec: str | Path) -> Database:
 
 def find_message(db: Database, name_or_id: str) -> Message:
     """A message by name, or by frame ID (``0xAA`` or ``170``)."""
-    try:
+    with contextlib.suppress(KeyError):
         return db.get_message_by_name(name_or_id)
-    except KeyError:
-        pass
-    try:
-        frame_id = int(name_or_id, 0)
-    except ValueError:
-        frame_id = None
-    if frame_id is not None:
-        try:
-            return db.get_message_by_frame_id(frame_id)
-        except KeyError:
-            pass
+    with contextlib.suppress(KeyError, ValueError):  # not a frame ID, or not in the DBC
+        return db.get_message_by_frame_id(int(name_or_id, 0))
     known = ", ".join(sorted(m.name for m in db.messages)[:20])
     raise CanConfigError(f"message {name_or_id!r} is not in the DBC (known: {known}, ...)")
 
