@@ -40,7 +40,7 @@ def _guarded(name: str, body: Callable[[argparse.Namespace], int]) -> Callable[.
                 code, error = EXIT_USAGE, f"{where}unexpected {type(exc).__name__}: {exc}"
                 error = " ".join(error.split())
         for log in logs:  # a damaged log is the error (and the cause of any other)
-            damage = log.report.damage if log.report is not None else []
+            damage = log.report.damage
             if damage:
                 more = f" (and {len(damage) - 1} more problems)" if len(damage) > 1 else ""
                 code, error = EXIT_USAGE, f"{log.path}: {damage[0]}{more}"
@@ -52,9 +52,6 @@ def _guarded(name: str, body: Callable[[argparse.Namespace], int]) -> Callable[.
     return run
 
 
-# -- inspect ----------------------------------------------------------------------------
-
-
 def _add_inspect(sub: Any) -> None:
     p = sub.add_parser(
         "inspect",
@@ -62,26 +59,21 @@ def _add_inspect(sub: Any) -> None:
         description="Topics with message counts, rates and gaps, time span, missed ticks and "
         "lateness percentiles (/daq/timing), change-detection and fault events "
         "(/diagnostics), distance travelled and the final estimated sensor errors "
-        "(/estimate/state). Also reads a file cut short by a crash.",
+        "(/estimate/state). Also reads a file cut short by a crash, and any MCAP (topics, "
+        "counts, schemas, encodings).",
     )
     p.add_argument("log", metavar="LOG.mcap")
     p.add_argument("--json", action="store_true", help="print JSON instead of text")
 
 
 def _cmd_inspect(args: argparse.Namespace) -> int:
+    import json
+
     from services.audit.inspect import inspect_log
 
     report = inspect_log(args.log)
-    if args.json:
-        import json
-
-        print(json.dumps(report.to_dict(), indent=2))
-    else:
-        print(report.text())
+    print(json.dumps(report.to_dict(), indent=2) if args.json else report.text())
     return EXIT_OK
-
-
-# -- replay -----------------------------------------------------------------------------
 
 
 def _add_replay(sub: Any) -> None:
@@ -94,46 +86,28 @@ def _add_replay(sub: Any) -> None:
         "--config FILE a new MCAP is written and the differences are printed.",
     )
     p.add_argument("log", metavar="LOG.mcap")
-    p.add_argument(
-        "continued",
-        nargs="*",
-        metavar="NEXT.mcap",
-        help="the files a rotation continued LOG in, in order (replayed as one run)",
-    )
+    more = "the files a rotation continued LOG in, in order (replayed as one run)"
+    p.add_argument("continued", nargs="*", metavar="NEXT.mcap", help=more)
     p.add_argument("--config", metavar="FILE", help="replay with this config instead")
-    p.add_argument(
-        "--out",
-        metavar="NEW.mcap",
-        help="write the replayed log here (default with --config: LOG-replay.mcap)",
-    )
-    p.add_argument(
-        "--progress",
-        action="store_true",
-        help="show the progress bar even when stderr is not a terminal",
-    )
+    out = "write the replayed log here (default with --config: LOG-replay.mcap)"
+    p.add_argument("--out", metavar="NEW.mcap", help=out)
+    bar = "show the progress bar even when stderr is not a terminal"
+    p.add_argument("--progress", action="store_true", help=bar)
     p.add_argument("--json", metavar="PATH", help="also write the comparison as JSON")
 
 
 def _cmd_replay(args: argparse.Namespace) -> int:
+    from services.audit.export import write_json
     from services.audit.replay import replay_log
 
     show = args.progress or sys.stderr.isatty()
     result = replay_log(
-        args.log,
-        config_path=args.config,
-        out=args.out,
-        progress=show,
-        continued=args.continued,
+        args.log, config_path=args.config, out=args.out, progress=show, continued=args.continued
     )
     print(result.text())
     if args.json:
-        from services.audit.export import write_json
-
         write_json(args.json, result.to_dict())
     return EXIT_OK if result.ok else EXIT_FINDING
-
-
-# -- export -----------------------------------------------------------------------------
 
 
 def _add_export(sub: Any) -> None:
@@ -141,29 +115,22 @@ def _add_export(sub: Any) -> None:
         "export",
         help="export topics as CSV, or trajectories as TUM files",
         description="csv: one file per topic (header row with units). tum: 'timestamp tx ty "
-        "tz qx qy qz qw' per line for /estimate/pose, each /baseline/*/pose and /truth/pose.",
+        "tz qx qy qz qw' per line for /estimate/pose, each /baseline/*/pose and /truth/pose. "
+        "Only topics of JSON messages.",
     )
     p.add_argument("log", metavar="LOG.mcap")
     p.add_argument("--format", choices=("csv", "tum"), required=True)
-    p.add_argument(
-        "--topic",
-        action="append",
-        metavar="TOPIC",
-        help="only this topic (repeatable; default: all, or all pose topics for tum)",
-    )
+    only = "only this topic (repeatable; default: all, or all pose topics for tum)"
+    p.add_argument("--topic", action="append", metavar="TOPIC", help=only)
     p.add_argument("--out", metavar="DIR", required=True, help="output directory")
 
 
 def _cmd_export(args: argparse.Namespace) -> int:
     from services.audit.export import export_log
 
-    written = export_log(args.log, fmt=args.format, topics=args.topic, out_dir=args.out)
-    for path, rows in written:
+    for path, rows in export_log(args.log, fmt=args.format, topics=args.topic, out_dir=args.out):
         print(f"{path}  ({rows} rows)")
     return EXIT_OK
-
-
-# -- plot -------------------------------------------------------------------------------
 
 
 def _add_plot(sub: Any) -> None:
@@ -182,14 +149,16 @@ def _add_plot(sub: Any) -> None:
 def _cmd_plot(args: argparse.Namespace) -> int:
     from services.audit.plot import plot_log
 
-    path = plot_log(args.log, args.out)
-    print(path)
+    print(plot_log(args.log, args.out))
     return EXIT_OK
 
 
 def register(subcommands: dict[str, Any]) -> None:
     """Add the audit commands to ``services.cli.SUBCOMMANDS``."""
-    subcommands["inspect"] = (_add_inspect, _guarded("inspect", _cmd_inspect))
-    subcommands["replay"] = (_add_replay, _guarded("replay", _cmd_replay))
-    subcommands["export"] = (_add_export, _guarded("export", _cmd_export))
-    subcommands["plot"] = (_add_plot, _guarded("plot", _cmd_plot))
+    for name, add, cmd in (
+        ("inspect", _add_inspect, _cmd_inspect),
+        ("replay", _add_replay, _cmd_replay),
+        ("export", _add_export, _cmd_export),
+        ("plot", _add_plot, _cmd_plot),
+    ):
+        subcommands[name] = (add, _guarded(name, cmd))

@@ -144,22 +144,10 @@ def _get(msg: Any, path: tuple[Any, ...]) -> Any:
     return "" if cur is None else cur
 
 
-def _shape_keys(msg: dict[str, Any]) -> Any:
-    """A comparable outline of a message's structure (keys and list lengths)."""
-    if isinstance(msg, dict):
-        return tuple((k, _shape_keys(v)) for k, v in msg.items())
-    if isinstance(msg, list):
-        if msg and all(not isinstance(v, dict | list) for v in msg):
-            return len(msg)
-        return "join"
-    return None
-
-
 class _CsvTopic:
     def __init__(self, path: Path, topic: str, first: dict[str, Any]) -> None:
         self.path = path
         self.shape = flatten_shape(first)
-        self.outline = _shape_keys(first)
         self.fh = _open_out(path, "utf-8")
         self.writer = csv.writer(self.fh)
         header = ["log_time_ns [ns]"]
@@ -172,16 +160,13 @@ class _CsvTopic:
 
     def write(self, log_time: int, msg: dict[str, Any]) -> None:
         row: list[Any] = [log_time]
-        if _shape_keys(msg) == self.outline:
-            row.extend(_get(msg, p) for _c, p in self.shape)
-            row.append("")
-        else:
-            for _c, p in self.shape:
-                try:
-                    row.append(_get(msg, p))
-                except _MissingField:
-                    row.append("")
-            row.append(json.dumps(msg, separators=(",", ":")))
+        for _c, p in self.shape:
+            try:
+                row.append(_get(msg, p))
+            except _MissingField:
+                row.append("")
+        same = flatten_shape(msg) == self.shape  # else its fields, all of them, as JSON
+        row.append("" if same else json.dumps(msg, separators=(",", ":")))
         self.writer.writerow(row)
         self.rows += 1
 

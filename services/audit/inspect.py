@@ -17,10 +17,11 @@ from __future__ import annotations
 import itertools
 import math
 import os
-from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
 from datetime import UTC, datetime
 from typing import Any
+
+import numpy as np
 
 from daq import messages as m
 from services.audit.mcap_read import McapLog, decode
@@ -40,18 +41,11 @@ def sigma_key(error_name: str, covariance_names: list[str] | dict[str, float]) -
     """The covariance-diagonal entry (the error state's residual) of a sensor-error
     estimate, e.g. ``gyro_bias_rps`` -> ``gyro_bias_residual_rps``."""
     names = set(covariance_names)
+    suffix = next((s for s in _UNIT_SUFFIXES if error_name.endswith(s)), "")
+    base = error_name[: len(error_name) - len(suffix)]
     alias = _SIGMA_ALIASES.get(error_name)
-    if alias in names:
-        return alias
-    base, suffix = error_name, ""
-    for s in _UNIT_SUFFIXES:
-        if error_name.endswith(s):
-            base, suffix = error_name[: -len(s)], s
-            break
-    for cand in (f"{base}_residual{suffix}", f"{base}_residual", f"{error_name}_residual"):
-        if cand in names:
-            return cand
-    return None
+    candidates = (alias, f"{base}_residual{suffix}", f"{base}_residual", f"{error_name}_residual")
+    return next((c for c in candidates if c in names), None)
 
 
 @dataclass
@@ -207,14 +201,8 @@ class InspectReport:
         for e in self.events:
             lines.append(f"    {e.t_s:9.3f} s  {e.level:<7} {e.kind:<10} {e.message}")
         if self.distance_m is not None:
-            lines.append(
-                f"  distance      {self.distance_m:.3f} m estimated"
-                + (
-                    f", {self.truth_distance_m:.3f} m true"
-                    if self.truth_distance_m is not None
-                    else ""
-                )
-            )
+            true = "" if self.truth_distance_m is None else f", {self.truth_distance_m:.3f} m true"
+            lines.append(f"  distance      {self.distance_m:.3f} m estimated{true}")
         if self.final_pose is not None:
             p = self.final_pose
             lines.append(
@@ -246,22 +234,13 @@ def _utc(ns: int) -> str:
     return datetime.fromtimestamp(ns / 1e9, tz=UTC).isoformat(timespec="milliseconds")
 
 
-def _percentile(sorted_values: Sequence[float], q: float) -> float:
-    if not sorted_values:
-        return 0.0
-    k = (len(sorted_values) - 1) * q / 100.0
-    lo = math.floor(k)
-    hi = min(lo + 1, len(sorted_values) - 1)
-    return sorted_values[lo] + (sorted_values[hi] - sorted_values[lo]) * (k - lo)
-
-
-_LEVELS = {
-    m.LOG_DEBUG: "debug",
-    m.LOG_INFO: "info",
-    m.LOG_WARNING: "warning",
-    m.LOG_ERROR: "error",
-    m.LOG_FATAL: "fatal",
-}
+_LEVELS = dict(
+    zip(
+        (m.LOG_DEBUG, m.LOG_INFO, m.LOG_WARNING, m.LOG_ERROR, m.LOG_FATAL),
+        ("debug", "info", "warning", "error", "fatal"),
+        strict=True,
+    )
+)
 
 
 def classify(level: int, text: str) -> str:
@@ -325,7 +304,6 @@ def inspect_log(path: str | os.PathLike[str]) -> InspectReport:
         except (ValueError, KeyError, TypeError, AttributeError) as exc:
             log.bad_message(topic, exc)
     rep = log.report
-    assert rep is not None
     md = log.metadata.get("posd", {})
     head = log.header
     out = InspectReport(
@@ -354,13 +332,11 @@ def inspect_log(path: str | os.PathLike[str]) -> InspectReport:
     for topic in log.topics():
         out.topics.append(_topic_stats(log, topic, times.get(topic, []), t0))
     if lateness:
-        lat, pro = sorted(lateness), sorted(process)
-        timing.lateness_p50_ms = _percentile(lat, 50) / 1e6
-        timing.lateness_p90_ms = _percentile(lat, 90) / 1e6
-        timing.lateness_p99_ms = _percentile(lat, 99) / 1e6
-        timing.lateness_max_ms = lat[-1] / 1e6
-        timing.process_p50_us = _percentile(pro, 50) / 1e3
-        timing.process_p99_us = _percentile(pro, 99) / 1e3
+        lat = np.percentile(lateness, [50, 90, 99, 100]) / 1e6  # linear between ranks
+        pro = np.percentile(process, [50, 99]) / 1e3
+        timing.lateness_p50_ms, timing.lateness_p90_ms, timing.lateness_p99_ms = lat[:3].tolist()
+        timing.lateness_max_ms = max(lateness) / 1e6
+        timing.process_p50_us, timing.process_p99_us = pro.tolist()
     out.timing = timing
     for log_time, level, name, text in events:
         kind = classify(level, text)

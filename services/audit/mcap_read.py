@@ -25,13 +25,14 @@ monotonic ns.
 from __future__ import annotations
 
 import io
+import os
 import struct
 import zlib
 from collections.abc import Callable, Iterable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import IO, Any, cast
 
 import orjson
 from mcap.exceptions import EndOfFile
@@ -134,13 +135,17 @@ class McapLog:
     schemas: dict[int, Schema] = field(default_factory=dict)
     channels: dict[int, Channel] = field(default_factory=dict)
     metadata: dict[str, dict[str, str]] = field(default_factory=dict)
-    report: ReadReport | None = None
+    report: ReadReport = field(init=False)
+    """what the last pass found (or the summary says: :meth:`open`)"""
     header: Header | None = None
     at: int = 0
     """byte offset of the record (chunk) the messages last yielded came from"""
 
+    def __post_init__(self) -> None:
+        self.report = ReadReport(str(self.path), 0)
+
     @classmethod
-    def open(cls, path: str | Path, *, full_pass: bool = True) -> McapLog:
+    def open(cls, path: str | os.PathLike[str], *, full_pass: bool = True) -> McapLog:
         """Open ``path``: its schemas, channels and metadata.
 
         full_pass: learn them from one pass over every record (messages skipped), which
@@ -189,15 +194,9 @@ class McapLog:
         self.channels.update(summary.channels)
         self.metadata.update(metadata)
         size = _file_size(self.path)
-        self.report = ReadReport(
-            str(self.path),
-            size,
-            complete=True,
-            has_statistics=True,
-            bytes_recovered=size - len(MCAP_MAGIC),
-            messages=summary.statistics.message_count,
-            chunks=summary.statistics.chunk_count,
-        )
+        stats = summary.statistics
+        self.report = ReadReport(str(self.path), size, True, True, bytes_recovered=size - 8)
+        self.report.messages, self.report.chunks = stats.message_count, stats.chunk_count
         return True
 
     # -- topics -------------------------------------------------------------------------
@@ -244,7 +243,6 @@ class McapLog:
         """Report a payload of ``topic`` (from the chunk at :attr:`at`) that the caller
         could not use (``exc``: why); the first of each topic is listed in the damage."""
         report = self.report
-        assert report is not None
         count = report.bad_messages.get(topic, 0)
         report.bad_messages[topic] = count + 1
         if count == 0:
@@ -290,7 +288,9 @@ class McapLog:
         skipped: list[Any] | None = None  # [offset, why, messages lost] of a skipped chunk
         try:
             records = StreamReader(
-                _BoundedReads(fh), emit_chunks=True, record_size_limit=MAX_RECORD_BYTES
+                cast(IO[bytes], _BoundedReads(fh)),
+                emit_chunks=True,
+                record_size_limit=MAX_RECORD_BYTES,
             ).records
             next_progress = 0
             while True:
@@ -359,7 +359,6 @@ class McapLog:
 
     def _skipped(self, offset: int, why: str, lost: int) -> None:
         report = self.report
-        assert report is not None
         report.messages_lost += lost
         report.damage.append(
             f"byte {offset}: chunk skipped: {why} "
@@ -370,10 +369,10 @@ class McapLog:
         """The walk stopped at the record at ``start`` (``exc``: mcap's reader's
         exception): say why in :attr:`report`; no header read is an :class:`AuditError`."""
         report = self.report
-        assert report is not None
         fh.seek(start)
         head = fh.read(9)
-        ends_closed = _ends_with_magic(fh)
+        fh.seek(max(report.file_size - len(MCAP_MAGIC), start))
+        ends_closed = fh.read() == MCAP_MAGIC  # the file was finished: not a crash
         if report.complete:
             why = "the closing magic is missing or wrong after the footer"
         elif len(head) < 9 or isinstance(exc, EndOfFile | struct.error):
@@ -381,10 +380,7 @@ class McapLog:
             report.torn = not ends_closed
         else:
             opcode, length = struct.unpack("<BQ", head)
-            try:
-                name = Opcode(opcode).name
-            except ValueError:
-                name = f"opcode 0x{opcode:02x}"
+            name = next((op.name for op in Opcode if op == opcode), f"opcode 0x{opcode:02x}")
             if length > report.file_size - start - 9:
                 why = f"{name} record of {length} bytes runs past the end of the file"
                 report.torn = not ends_closed
@@ -408,7 +404,6 @@ class McapLog:
         """The messages of ``selected`` channels in a chunk's decompressed records (read
         by mcap's stream reader); its channels and schemas are taken in on the way."""
         report = self.report
-        assert report is not None
         out: list[RawMessage] = []
         append, get = out.append, selected.get
         stream = io.BytesIO(data)
@@ -449,44 +444,32 @@ class _BadChunk(Exception):
 def _decompressed(chunk: Chunk) -> bytes:
     """A chunk's records: decompressed to at most the size it declares (which must be
     at most :data:`MAX_CHUNK_BYTES`), the size and the CRC (unless 0) checked."""
-    size = chunk.uncompressed_size
+    size, name = chunk.uncompressed_size, chunk.compression
     if size > MAX_CHUNK_BYTES:
         raise _BadChunk(f"declares {size} bytes uncompressed, above the limit of {MAX_CHUNK_BYTES}")
+    if name not in ("zstd", "lz4", ""):
+        raise _BadChunk(f"unknown compression {name!r}")
     try:
-        if chunk.compression == "zstd":
+        if name == "zstd":
             import zstandard
 
             dctx = zstandard.ZstdDecompressor(max_window_size=1 << 27)
             with dctx.stream_reader(chunk.data, read_across_frames=True) as reader:
                 data = reader.read(size + 1)
-        elif chunk.compression == "lz4":
+        elif name == "lz4":
             import lz4.frame
 
             data = lz4.frame.LZ4FrameDecompressor().decompress(chunk.data, max_length=size + 1)
-        elif chunk.compression == "":
-            data = chunk.data
         else:
-            raise _BadChunk(f"unknown compression {chunk.compression!r}")
-    except _BadChunk:
-        raise
-    except ImportError as exc:
-        raise _BadChunk(f"{chunk.compression} needs the {exc.name!r} package") from None
-    except Exception as exc:  # zstandard.ZstdError, lz4's RuntimeError
-        raise _BadChunk(f"bad {chunk.compression} data ({exc})") from None
+            data = chunk.data
+    except Exception as exc:  # zstandard.ZstdError, lz4's RuntimeError, an ImportError
+        raise _BadChunk(f"bad {name} data ({type(exc).__name__}: {exc})") from None
     if len(data) != size:
         more = "more" if len(data) > size else f"{len(data)}"
         raise _BadChunk(f"inflates to {more} bytes, not the {size} it declares")
     if chunk.uncompressed_crc != 0 and zlib.crc32(data) != chunk.uncompressed_crc:
         raise _BadChunk("CRC mismatch (corrupt data)")
     return data
-
-
-def _ends_with_magic(fh: io.BufferedReader) -> bool:
-    fh.seek(0, io.SEEK_END)
-    if fh.tell() < 2 * len(MCAP_MAGIC):
-        return False
-    fh.seek(-len(MCAP_MAGIC), io.SEEK_END)
-    return fh.read() == MCAP_MAGIC
 
 
 def _file_size(path: Path) -> int:

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import math
 import os
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -29,6 +30,9 @@ BIASES = (
     ("accel_bias_x_mps2", "accel bias x [m/s²]"),
     ("accel_bias_y_mps2", "accel bias y [m/s²]"),
 )
+
+
+_PLOTTED = ("/estimate/state", "/truth/pose", "/diagnostics")
 
 
 @dataclass
@@ -66,23 +70,28 @@ def collect(log: McapLog) -> PlotData:
     topics = [
         t
         for t in log.topics()
-        if t in ("/estimate/state", "/truth/pose", "/diagnostics")
-        or (t.startswith("/baseline/") and t.endswith("/pose"))
+        if t in _PLOTTED
         or t.startswith("/fusion/status/")
+        or re.fullmatch("/baseline/[^/]+/pose", t)
     ]
     t0: int | None = None
     open_events: dict[str, int] = {}
     raw_events: list[tuple[int, int | None, str]] = []
-    bias_names = [b for b, _ in BIASES]
     for topic, log_time, _pub, payload in log.messages(topics):
-        if t0 is None:
-            t0 = log_time
+        t0 = log_time if t0 is None else t0
         try:
             msg = decode(payload)
-            if topic == "/diagnostics":
-                _take_event(msg, log_time, open_events, raw_events)
-            else:
-                _take(data, topic, (log_time - t0) / 1e9, msg, bias_names)
+            text = str(msg.get("message", "")) if topic == "/diagnostics" else ""
+            if text.startswith("change detected: "):
+                label = text[len("change detected: ") :].split(":", 1)[0]
+                open_events[label] = len(raw_events)
+                raw_events.append((log_time, None, label))
+            elif text.startswith("change ended: "):
+                idx = open_events.pop(text[len("change ended: ") :].rsplit(" after ", 1)[0], -1)
+                if idx >= 0:
+                    raw_events[idx] = (raw_events[idx][0], log_time, raw_events[idx][2])
+            elif topic != "/diagnostics":
+                _take(data, topic, (log_time - t0) / 1e9, msg)
         except (ValueError, KeyError, TypeError, AttributeError) as exc:
             log.bad_message(topic, exc)
     base = t0 or 0
@@ -93,14 +102,14 @@ def collect(log: McapLog) -> PlotData:
     return data
 
 
-def _take(data: PlotData, topic: str, ts: float, msg: Any, bias_names: list[str]) -> None:
+def _take(data: PlotData, topic: str, ts: float, msg: Any) -> None:
     """One message of a plotted topic into ``data`` (raises ValueError, KeyError,
     TypeError or AttributeError for one posd does not write, leaving ``data`` as it was)."""
     if topic == "/estimate/state":
         point = [float(msg[k]) for k in ("x_m", "y_m", "theta_rad")]
         errors, cov = dict(msg.get("sensor_errors", {})), dict(msg.get("covariance_diagonal", {}))
         biases = []
-        for name in bias_names:
+        for name, _label in BIASES:
             if name in errors:
                 key = sigma_key(name, cov)
                 sigma = math.sqrt(max(float(cov[key]), 0.0)) if key else math.nan
@@ -110,13 +119,6 @@ def _take(data: PlotData, topic: str, ts: float, msg: Any, bias_names: list[str]
             vals, sig = data.biases.setdefault(name, ([], []))
             vals.append(value)
             sig.append(sigma)
-    elif topic == "/truth/pose" or topic.startswith("/baseline/"):
-        point = list(_pose_xy_theta(msg))
-        track = (
-            data.truth
-            if topic == "/truth/pose"
-            else data.baselines.setdefault(topic.split("/")[2], _Track())
-        )
     elif topic.startswith("/fusion/status/"):
         source = str(msg.get("source") or topic.rsplit("/", 1)[-1])
         pairs = zip(msg["innovation"], msg["innovation_variance"], strict=False)
@@ -126,57 +128,12 @@ def _take(data: PlotData, topic: str, ts: float, msg: Any, bias_names: list[str]
         values.extend(normalised)
         rejected.extend([bool(msg.get("rejected"))] * len(normalised))
         return
-    else:
-        return
+    else:  # /truth/pose, /baseline/<name>/pose
+        point = list(_pose_xy_theta(msg))
+        truth = topic == "/truth/pose"
+        track = data.truth if truth else data.baselines.setdefault(topic.split("/")[2], _Track())
     for column, value in zip((track.t, track.x, track.y, track.theta), [ts, *point], strict=True):
         column.append(value)
-
-
-def _take_event(
-    msg: Any,
-    log_time: int,
-    open_events: dict[str, int],
-    raw_events: list[tuple[int, int | None, str]],
-) -> None:
-    """A change-detection episode's start or end from a /diagnostics message."""
-    text = str(msg.get("message", ""))
-    if text.startswith("change detected: "):
-        label = text[len("change detected: ") :].split(":", 1)[0]
-        open_events[label] = len(raw_events)
-        raw_events.append((log_time, None, label))
-    elif text.startswith("change ended: "):
-        label = text[len("change ended: ") :].rsplit(" after ", 1)[0]
-        idx = open_events.pop(label, None)
-        if idx is not None:
-            start, _end, lab = raw_events[idx]
-            raw_events[idx] = (start, log_time, lab)
-
-
-def _unwrap(values: list[float]) -> list[float]:
-    out: list[float] = []
-    offset = 0.0
-    prev: float | None = None
-    for v in values:
-        if prev is not None:
-            d = v - prev
-            if d > math.pi:
-                offset -= 2 * math.pi
-            elif d < -math.pi:
-                offset += 2 * math.pi
-        out.append(v + offset)
-        prev = v
-    return out
-
-
-def _nearest_index(times: list[float], t: float) -> int:
-    import bisect
-
-    i = bisect.bisect_left(times, t)
-    if i <= 0:
-        return 0
-    if i >= len(times):
-        return len(times) - 1
-    return i if times[i] - t < t - times[i - 1] else i - 1
 
 
 def plot_log(log_path: str | os.PathLike[str], out: str | os.PathLike[str]) -> Path:
@@ -187,6 +144,7 @@ def plot_log(log_path: str | os.PathLike[str], out: str | os.PathLike[str]) -> P
 
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt
+        import numpy as np
     except ImportError:
         raise AuditError(
             "matplotlib is not installed: pip install 'posd[plot]' (or matplotlib)"
@@ -213,14 +171,8 @@ def plot_log(log_path: str | os.PathLike[str], out: str | os.PathLike[str]) -> P
     ax_traj.plot(est.x, est.y, color="C0", lw=2.0, label="estimate (error-model filter)")
     styles = ["--", "-.", ":", (0, (5, 1, 1, 1))]
     for k, (name, b) in enumerate(sorted(data.baselines.items())):
-        ax_traj.plot(
-            b.x,
-            b.y,
-            ls=styles[k % len(styles)],
-            lw=1.1,
-            color=f"C{k + 2}",
-            label=f"baseline: {name}",
-        )
+        style: dict[str, Any] = {"ls": styles[k % len(styles)], "lw": 1.1, "color": f"C{k + 2}"}
+        ax_traj.plot(b.x, b.y, **style, label=f"baseline: {name}")
     if data.truth.t:
         ax_traj.plot(data.truth.x, data.truth.y, color="k", lw=1.0, alpha=0.8, label="truth")
     ax_traj.plot(est.x[0], est.y[0], "o", color="C0", ms=7, label="start")
@@ -229,7 +181,7 @@ def plot_log(log_path: str | os.PathLike[str], out: str | os.PathLike[str]) -> P
     span = max(max(est.x) - min(est.x), max(est.y) - min(est.y), 1e-6)
     groups: list[tuple[float, float, list[str]]] = []
     for start, _end, label in data.events:
-        i = _nearest_index(est.t, start)
+        i = min(range(len(est.t)), key=lambda i: abs(est.t[i] - start))  # nearest
         x, y = est.x[i], est.y[i]
         for gx, gy, labels in groups:
             if math.hypot(x - gx, y - gy) < 0.03 * span:
@@ -238,44 +190,34 @@ def plot_log(log_path: str | os.PathLike[str], out: str | os.PathLike[str]) -> P
         else:
             groups.append((x, y, [f"{start:.1f} s {label}"]))
     for k, (x, y, labels) in enumerate(groups):
-        ax_traj.plot(
-            x,
-            y,
-            marker="*",
-            color="C3",
-            ms=14,
-            mec="k",
-            ls="none",
-            label="change detected" if k == 0 else None,
-        )
+        legend = "change detected" if k == 0 else None
+        ax_traj.plot(x, y, marker="*", color="C3", ms=14, mec="k", ls="none", label=legend)
+        box = {"boxstyle": "round,pad=0.2", "fc": "white", "ec": "C3", "alpha": 0.8}
+        text = "\n".join(labels)
         ax_traj.annotate(
-            "\n".join(labels),
+            text,
             (x, y),
             textcoords="offset points",
             xytext=(8, -8),
             va="top",
             fontsize=7.5,
             color="C3",
-            bbox={"boxstyle": "round,pad=0.2", "fc": "white", "ec": "C3", "alpha": 0.8},
+            bbox=box,
         )
     ax_traj.set_aspect("equal", adjustable="datalim")
     ax_traj.set_xlabel("x [m] (navigation frame)")
     ax_traj.set_ylabel("y [m]")
     ax_traj.grid(True, alpha=0.3)
     ax_traj.legend(loc="best", fontsize=8)
+    torn = not log.report.complete
     ax_traj.set_title(
-        f"{log.path.name}: trajectory"
-        + (
-            ""
-            if log.report is None or log.report.complete
-            else " (file not closed: recovered part)"
-        )
+        f"{log.path.name}: trajectory" + (" (file not closed: recovered part)" * torn)
     )
     time_axes = []
     ax_head = fig.add_subplot(grid[1])
-    ax_head.plot(est.t, _unwrap(est.theta), color="C0", label="estimate")
+    ax_head.plot(est.t, np.unwrap(est.theta), color="C0", label="estimate")
     if data.truth.t:
-        ax_head.plot(data.truth.t, _unwrap(data.truth.theta), color="k", lw=0.8, label="truth")
+        ax_head.plot(data.truth.t, np.unwrap(data.truth.theta), color="k", lw=0.8, label="truth")
     ax_head.set_ylabel("heading [rad]")
     ax_head.legend(loc="best", fontsize=8)
     time_axes.append(ax_head)
@@ -298,13 +240,14 @@ def plot_log(log_path: str | os.PathLike[str], out: str | os.PathLike[str]) -> P
     if data.innovations:
         ax = fig.add_subplot(grid[rows - 1], sharex=ax_head)
         for k, (source, (ts, vals, rej)) in enumerate(sorted(data.innovations.items())):
-            ok_t = [t for t, r in zip(ts, rej, strict=True) if not r]
-            ok_v = [v for v, r in zip(vals, rej, strict=True) if not r]
-            ax.plot(ok_t, ok_v, ".", ms=2.5, color=f"C{k}", label=source)
-            bad_t = [t for t, r in zip(ts, rej, strict=True) if r]
-            bad_v = [v for v, r in zip(vals, rej, strict=True) if r]
-            if bad_t:
-                ax.plot(bad_t, bad_v, "x", ms=5, color=f"C{k}", label=f"{source} (rejected)")
+            for rejected, marker, ms, label in (
+                (False, ".", 2.5, ""),
+                (True, "x", 5, " (rejected)"),
+            ):
+                pts = [(t, v) for t, v, r in zip(ts, vals, rej, strict=True) if r == rejected]
+                if pts or not rejected:
+                    xs, ys = zip(*pts, strict=True) if pts else ((), ())
+                    ax.plot(xs, ys, marker, ms=ms, color=f"C{k}", label=source + label)
         ax.axhline(3, color="k", lw=0.6, ls=":")
         ax.axhline(-3, color="k", lw=0.6, ls=":")
         ax.set_yscale("symlog", linthresh=3.0)  # linear within the +-3 sigma gate
