@@ -23,6 +23,9 @@ alike:
   (encoding, mcap records, zstd chunks, the flush every 0.5 s) into a temporary
   directory: the writer thread's CPU per tick.
 
+``--classes`` instead compares the message classes and codecs :mod:`daq.messages` chose
+between (:func:`measure_classes`).
+
 It prints the median and mean microseconds per tick of each, the ratios, and the target
 for the pipeline's own cost (<= 20 us median per tick); the load average is recorded at
 start and end (the machine is shared).
@@ -239,12 +242,92 @@ def measure(seconds: float, repeats: int) -> dict[str, Any]:
     return result
 
 
+def _field_type(value: Any) -> Any:
+    if isinstance(value, dict):
+        return dict[str, float]
+    return Any if value is None else type(value)
+
+
+def _builder(cls: Any) -> Callable[[dict[str, Any]], Any]:
+    return lambda fields: cls(**fields)
+
+
+def measure_classes(seconds: float = 5.0, repeats: int = 7) -> dict[str, dict[str, float]]:
+    """us per message to build and to encode real ``/estimate/state``, ``/daq/timing``
+    and ``/raw/counter/*`` messages as each candidate class (dict of a TypedDict,
+    msgspec Struct, dataclass, pydantic model) with each codec: the median over the
+    messages, then the median of ``repeats`` passes (how daq.messages chose). msgspec
+    is not a posd dependency: ``pip install msgspec`` for its rows."""
+    import dataclasses
+    import json as stdlib_json
+
+    import msgspec
+    import orjson
+    import pydantic
+
+    cfg, params, ticks = _inputs(seconds)
+    pipeline = _pipeline(cfg, params, ticks[0][1])
+    groups: dict[str, list[dict[str, Any]]] = {}
+    for tick, snapshot in ticks:
+        for topic, _t, msg in pipeline.process(tick, snapshot):
+            key = "/raw/counter/*" if topic.startswith("/raw/counter/") else topic
+            if key in ("/estimate/state", "/daq/timing", "/raw/counter/*"):
+                groups.setdefault(key, []).append(dict(msg))
+    enc = msgspec.json.Encoder().encode
+    stdlib = stdlib_json.JSONEncoder(separators=(",", ":"), allow_nan=False).encode
+
+    def per_message(fn: Callable[[Any], Any], items: list[Any]) -> float:
+        clock = time.perf_counter_ns
+        medians = []
+        for _ in range(repeats):
+            ns = []
+            for item in items:
+                t0 = clock()
+                fn(item)
+                ns.append(clock() - t0)
+            medians.append(statistics.median(ns))
+        return statistics.median(medians) / 1e3
+
+    out: dict[str, dict[str, float]] = {}
+    for key, items in groups.items():
+        kinds = {k: _field_type(v) for k, v in items[0].items()}
+        dc = dataclasses.make_dataclass("DC", list(kinds.items()), slots=True)
+        st = msgspec.defstruct("ST", list(kinds.items()))
+        pm = pydantic.create_model("PM", **{k: (t, ...) for k, t in kinds.items()})  # type: ignore[call-overload]
+        built = {c: [c(**d) for d in items] for c in (dc, st, pm)}
+        out[key] = {
+            "dict_stdlib_json_encode": per_message(lambda d: stdlib(d).encode(), items),
+            "dict_build": per_message(dict, items),
+            "dict_msgspec_encode": per_message(enc, items),
+            "dict_orjson_encode": per_message(orjson.dumps, items),
+            "struct_build": per_message(_builder(st), items),
+            "struct_msgspec_encode": per_message(enc, built[st]),
+            "dataclass_build": per_message(_builder(dc), items),
+            "dataclass_msgspec_encode": per_message(enc, built[dc]),
+            "dataclass_orjson_encode": per_message(orjson.dumps, built[dc]),
+            "pydantic_build": per_message(_builder(pm), items),
+            "pydantic_dump_json": per_message(lambda x: x.model_dump_json(), built[pm]),
+        }
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m bench.pipeline_cost", description=__doc__)
     parser.add_argument("--json", type=Path, help="write the figures as JSON here")
     parser.add_argument("--seconds", type=float, default=60.0, help="virtual robot run, s")
     parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument(
+        "--classes", action="store_true", help="only the message class / codec comparison"
+    )
     args = parser.parse_args(argv)
+    if args.classes:
+        classes = measure_classes()
+        for key, row in classes.items():
+            print(f"{key}, us per message:")
+            print("\n".join(f"  {name:<28} {us:6.2f}" for name, us in row.items()))
+        if args.json:
+            args.json.write_text(json.dumps(classes, indent=2) + "\n", encoding="utf-8")
+        return 0
     r = measure(args.seconds, max(1, args.repeats))
 
     def line(label: str, s: dict[str, float]) -> str:
@@ -264,7 +347,7 @@ def main(argv: list[str] | None = None) -> int:
         lines.append(line("  records='state'", r["process_replay"]))
         lines.insert(2, line("  records='state'", r["process_state"]))
     lines += [
-        line("encode (msgspec)", r["encode"]),
+        line("encode (orjson)", r["encode"]),
         line("write_many (thread CPU)", r["write"]),
         "  encode per message (median over the run's messages in order, us):",
     ]

@@ -1,36 +1,39 @@
 """The messages posd writes: one typed class per topic, one codec.
 
-Every topic's message is a :class:`typing.TypedDict` below: the pipeline builds it as a
-plain dict literal of that type, and :func:`encode` (``msgspec.json.Encoder``, C) writes
-it. posd's own schemas (``posd.*``) are generated from their class with
-``msgspec.json.schema``; the Foxglove well-known messages (``foxglove.PoseInFrame``,
-``foxglove.FrameTransform``, ``foxglove.Log``) use Foxglove's official schema files from
-``daq/schemas/`` verbatim, their classes only type the builders.
+Every topic's message is a :class:`~typing_extensions.TypedDict` below: the pipeline
+builds it as a plain dict literal of that type and :func:`encode` (``orjson.dumps``, C)
+writes it; ``orjson.loads`` reads it back (posd replay, the audit). posd's own schemas
+(``posd.*``) are generated from their class (``pydantic.TypeAdapter(cls).json_schema()``:
+pydantic is posd's config library already); the Foxglove well-known messages
+(``foxglove.PoseInFrame``, ``foxglove.FrameTransform``, ``foxglove.Log``) use Foxglove's
+official schema files from ``daq/schemas/`` verbatim, their classes only type the
+builders.
 
-Why TypedDict + msgspec, measured (``/tmp`` script over the messages of a 5 s pipeline
-run of the virtual robot, us per message, median of 7 medians, this shared 2-core VM;
-build = making the object from its fields, encode = to JSON bytes):
+Chosen by measurement (``python -m bench.pipeline_cost --classes``: the messages of a 5 s
+virtual-robot run, us per message, median of 7 medians, this shared 2-core VM at load
+4-7; build = making the object from its fields, encode = to JSON bytes):
 
-====================================  ===============  ===========  ===============
-class, codec                          /estimate/state  /daq/timing  /raw/counter/*
-====================================  ===============  ===========  ===============
-dict, stdlib json (the old generic)   25.5             3.02         2.90
-TypedDict (dict), msgspec             0.14 + 1.90      0.15 + 0.30  0.14 + 0.28
-TypedDict (dict), orjson              0.14 + 1.48      0.15 + 0.34  0.14 + 0.24
-msgspec Struct, msgspec               0.34 + 1.76      0.37 + 0.22  0.31 + 0.22
-dataclass, msgspec                    0.47 + 1.99      0.52 + 0.47  0.42 + 0.43
-dataclass, orjson                     0.47 + 2.21      0.52 + 0.99  0.42 + 0.85
-pydantic, model_dump_json             2.90 + 4.81      1.81 + 1.22  2.21 + 1.16
-====================================  ===============  ===========  ===============
+=================================  ===============  ===========  ===============
+class, codec                       /estimate/state  /daq/timing  /raw/counter/*
+=================================  ===============  ===========  ===============
+dict, stdlib json (the old one)    26.5             3.74         3.06
+TypedDict (dict), orjson           0.15 + 1.22      0.14 + 0.47  0.11 + 0.23
+TypedDict (dict), msgspec          0.15 + 1.91      0.14 + 0.43  0.11 + 0.28
+msgspec Struct, msgspec            0.39 + 1.80      0.47 + 0.29  0.33 + 0.22
+dataclass, msgspec                 0.54 + 2.02      0.53 + 0.47  0.44 + 0.43
+dataclass, orjson                  0.54 + 1.99      0.53 + 1.02  0.44 + 0.85
+pydantic model, model_dump_json    3.11 + 3.58      1.98 + 1.26  1.54 + 1.16
+=================================  ===============  ===========  ===============
 
-Built and encoded, a dict of a TypedDict is the cheapest (a Struct encodes slightly
-faster but costs more to build), it stays what every reader of the records indexes and
-compares (``msg["x_m"]``), and msgspec both generates its JSON Schema and can decode and
-validate it. msgspec over orjson: one library for schemas, encoding and typed decoding.
+Built and encoded, a dict of a TypedDict is the cheapest (a Struct encodes a little
+faster but costs more to build), and it stays what every reader of the records indexes
+and compares (``msg["x_m"]``). A whole tick's records (19 messages): orjson 16-18 us,
+msgspec 19-20 us; orjson is also the codec the readers already use, so one codec writes
+and reads, with no new dependency.
 
 Non-finite floats: JSON has none. The builders write a non-finite value of a nullable
 field as null and of a pose or state number as 0.0 (as before); a NaN that reaches
-:func:`encode` anyway is written as null (msgspec's rule), never as invalid JSON.
+:func:`encode` anyway is written as null (orjson's rule), never as invalid JSON.
 
 Units: SI (metres, radians, seconds, m/s, rad/s, m/s^2); times are integer nanoseconds.
 ``t_ns`` fields are on the monotonic clock (what the HAL stamps); MCAP ``log_time`` is the
@@ -43,9 +46,11 @@ import json
 import math
 from functools import cache
 from importlib import resources
-from typing import Annotated, Any, NotRequired, TypedDict
+from typing import Annotated, Any, NotRequired
 
-import msgspec
+import orjson
+from pydantic import ConfigDict, Field, TypeAdapter
+from typing_extensions import TypedDict  # pydantic's schemas need it before Python 3.12
 
 SCHEMA_ENCODING = "jsonschema"
 MESSAGE_ENCODING = "json"
@@ -62,21 +67,25 @@ _FOXGLOVE_FILES = {
 # foxglove.LogLevel
 LOG_DEBUG, LOG_INFO, LOG_WARNING, LOG_ERROR, LOG_FATAL = 1, 2, 3, 4, 5
 
-encode = msgspec.json.Encoder().encode
+encode = orjson.dumps
 """``message -> bytes``: the JSON of any message posd writes (compact, keys in the
-dict's order). What the MCAP writer writes is what this returns."""
+dict's order, floats as their shortest round-trip text, NaN/inf as null). What the MCAP
+writer writes is what this returns; :func:`orjson.loads` reads it back."""
 
 
 def _doc(text: str) -> Any:
-    return msgspec.Meta(description=text)
+    return Field(description=text)
 
 
 # -- posd's own messages (schemas generated from these classes) ---------------------------
 
 
 def _schema_name(name: str) -> Any:
+    """Names a posd message class: its schema's title, unknown fields refused."""
+
     def mark(cls: Any) -> Any:
         cls.schema_name = name
+        cls.__pydantic_config__ = ConfigDict(title=name, extra="forbid")
         return cls
 
     return mark
@@ -274,12 +283,8 @@ class Log(TypedDict):
 
 
 def posd_schema(cls: Any) -> dict[str, Any]:
-    """The JSON Schema of a posd message class: msgspec's, titled with its schema name,
-    unknown fields refused."""
-    generated = msgspec.json.schema(cls)
-    schema: dict[str, Any] = generated["$defs"][cls.__name__]
-    schema["title"] = cls.schema_name
-    schema["additionalProperties"] = False
+    """The JSON Schema of a posd message class (pydantic's, of the TypedDict)."""
+    schema: dict[str, Any] = TypeAdapter(cls).json_schema()
     return schema
 
 

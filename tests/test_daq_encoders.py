@@ -1,6 +1,6 @@
-"""The one codec of :mod:`daq.messages` (:func:`daq.messages.encode`, msgspec's JSON
-encoder): what it writes reads back as the same values, every record of a pipeline run
-validates against its channel's schema, and JSON's missing NaN/inf are null."""
+"""The one codec of :mod:`daq.messages` (:func:`daq.messages.encode`, orjson): what it
+writes reads back as the same values, every record of a pipeline run validates against
+its channel's schema, and JSON's missing NaN/inf are null."""
 
 from __future__ import annotations
 
