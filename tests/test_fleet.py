@@ -175,6 +175,26 @@ def _dies_once(marker: Path, task: fleet_scan.LogTask, config: str | None) -> di
     return fleet_scan.scan_log(task, config)
 
 
+def test_scan_with_config_replays_every_log(fleet: Fleet, tmp_path: Path) -> None:
+    out = tmp_path / "replayed.parquet"
+    config = softer_gyro_config(tmp_path / "soft.toml")
+    logs = [str(fleet.logs / "beta"), str(fleet.logs / "gamma"), str(fleet.corrupt)]
+    result = fleet_scan.scan(logs, out, config=str(config), workers=2, processes=False)
+    assert result.rows == 3 and result.errors == 1  # the corrupt file
+    df = duckdb.sql(f"SELECT * FROM '{out}' WHERE ok ORDER BY robot_id").df()
+    assert df["robot_id"].tolist() == ["beta", "gamma"]
+    for _, row in df.iterrows():
+        assert pd.isna(row["replay_error"]), row["replay_error"]
+        assert row["replay_config"] == str(config)
+        assert row["replay_ticks"] == row["ticks"] == 300  # gamma: its files as one run
+        assert row["replay_max_position_m"] >= row["replay_end_point_m"] >= 0
+        assert row["replay_max_heading_rad"] > 0  # a 3 Hz gyro prefilter moves the heading
+        assert math.isfinite(row["replay_est_gyro_bias_rps"])
+        assert row["replay_est_gyro_bias_rps_sigma"] > 0 and row["replay_changes"] >= 0
+    for d in ("beta", "gamma"):
+        assert not list((fleet.logs / d).glob("*replay*"))  # nothing written beside the logs
+
+
 def test_killed_worker_is_retried_and_each_log_is_once(fleet: Fleet, tmp_path: Path) -> None:
     marker = tmp_path / "killed-once"
     out = tmp_path / "fleet.parquet"
@@ -348,11 +368,11 @@ def test_weighted_trend_recovers_a_slope() -> None:
 
 
 @pytest.mark.slow
-def test_cli_scan_with_config_on_a_separate_scheduler_and_worker(
+def test_cli_scan_on_a_separate_scheduler_and_worker(
     fleet: Fleet, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     """``posd fleet scan --scheduler`` against ``dask scheduler`` and ``dask worker``
-    processes: the worker runs the replay with ``--config``."""
+    processes started here (the same code path as a real cluster)."""
     dask = str(Path(sys.executable).with_name("dask"))
     info = tmp_path / "scheduler.json"
     quiet: dict[str, Any] = {"stdout": subprocess.DEVNULL, "stderr": subprocess.DEVNULL}
@@ -373,32 +393,22 @@ def test_cli_scan_with_config_on_a_separate_scheduler_and_worker(
             time.sleep(0.1)
         address = json.loads(info.read_text())["address"]
         out = tmp_path / "beta.parquet"
-        config = softer_gyro_config(tmp_path / "soft.toml")
         code = cli.main([
-            "fleet", "scan", str(fleet.logs / "beta"), "--out", str(out), "--config",
-            str(config), "--scheduler", address, "--progress",
+            "fleet", "scan", str(fleet.logs / "beta"), str(fleet.torn), "--out", str(out),
+            "--scheduler", address, "--progress",
         ])  # fmt: skip
         printed = capsys.readouterr()
     finally:
-        for p in started:
+        for p in reversed(started):  # the worker first: it would wait for the scheduler
             p.terminate()
-        for p in started:
             try:
                 p.wait(timeout=20)
             except subprocess.TimeoutExpired:
                 p.kill()
                 p.wait()
     assert code == 0, printed.err
-    assert "1 logs (1 files)" in printed.out and "x real time" in printed.out
-    assert "1/1 logs" in printed.err and "logs/s" in printed.err and "ETA" in printed.err
-    df = duckdb.sql(f"SELECT * FROM '{out}'").df()
-    assert len(df) == 1 and df["ok"].all(), df["error"].tolist()
-    row = df.iloc[0]
-    assert row["robot_id"] == "beta" and pd.isna(row["replay_error"]), row["replay_error"]
-    assert row["replay_config"] == str(config)
-    assert row["replay_ticks"] == row["ticks"] == 300
-    assert row["replay_max_position_m"] >= row["replay_end_point_m"] >= 0
-    assert row["replay_max_heading_rad"] > 0  # a 3 Hz gyro prefilter moves the heading
-    assert math.isfinite(row["replay_est_gyro_bias_rps"])
-    assert row["replay_est_gyro_bias_rps_sigma"] > 0 and row["replay_changes"] >= 0
-    assert not list((fleet.logs / "beta").glob("*replay*"))  # nothing written beside the logs
+    assert "2 logs (2 files)" in printed.out and "on 1 workers" in printed.out
+    assert "2/2 logs" in printed.err and "logs/s" in printed.err and "ETA" in printed.err
+    df = duckdb.sql(f"SELECT * FROM '{out}' ORDER BY integrity").df()
+    assert df["ok"].all() and df["robot_id"].tolist() == ["beta", "beta"]
+    assert df["integrity"].tolist() == ["closed", "recovered"]
