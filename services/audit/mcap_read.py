@@ -30,6 +30,7 @@ import struct
 import zlib
 from collections.abc import Callable, Iterable, Iterator
 from contextlib import contextmanager
+from contextvars import ContextVar
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, Any, cast
@@ -109,18 +110,18 @@ class _BoundedReads:
         return self._read(n if 0 <= n <= MAX_RECORD_BYTES else MAX_RECORD_BYTES)
 
 
-_WATCHED: list[list[McapLog]] = []
+_WATCHED: ContextVar[list[McapLog] | None] = ContextVar("_WATCHED", default=None)
 
 
 @contextmanager
 def watching() -> Iterator[list[McapLog]]:
     """The logs opened inside the ``with`` block (for a command to report their damage)."""
     logs: list[McapLog] = []
-    _WATCHED.append(logs)
+    token = _WATCHED.set(logs)
     try:
         yield logs
     finally:
-        _WATCHED.remove(logs)
+        _WATCHED.reset(token)
 
 
 @dataclass
@@ -155,8 +156,9 @@ class McapLog:
         """
         log = cls(Path(path))
         log._check_magic()
-        for logs in _WATCHED:
-            logs.append(log)
+        watched = _WATCHED.get()
+        if watched is not None:
+            watched.append(log)
         if full_pass or not log._read_summary():
             for _ in log.message_batches(()):
                 pass
