@@ -140,7 +140,8 @@ class InspectReport:
         lines = [f"posd inspect {self.path}"]
         size = f"{self.file_bytes / 1e6:.2f} MB"
         if self.closed:
-            lines.append(f"  file          {size}, closed cleanly (summary section and indexes)")
+            summary = "summary section and indexes" if self.summary_section else "no summary"
+            lines.append(f"  file          {size}, closed cleanly ({summary})")
         else:
             pct = 100.0 * self.bytes_recovered / self.file_bytes if self.file_bytes else 0.0
             lines.append(
