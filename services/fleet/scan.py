@@ -50,9 +50,11 @@ import math
 import os
 import re
 import shutil
+import signal
 import socket
 import sys
 import tempfile
+import threading
 import time
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
@@ -545,13 +547,20 @@ class Cluster:
                 ) from None
             return
         n = workers or len(os.sched_getaffinity(0))
-        with dask.config.set({"distributed.scheduler.allowed-failures": ALLOWED_FAILURES}):
-            self.cluster = LocalCluster(
-                n_workers=n,
-                threads_per_worker=1,
-                processes=processes,
-                dashboard_address=None,
-            )
+        # the worker processes start with SIGINT ignored: Ctrl-C reaches the whole process
+        # group, and the client, not each worker, is to stop the scan (and then the cluster)
+        restore = signal.signal(signal.SIGINT, signal.SIG_IGN) if _main_thread() else None
+        try:
+            with dask.config.set({"distributed.scheduler.allowed-failures": ALLOWED_FAILURES}):
+                self.cluster = LocalCluster(
+                    n_workers=n,
+                    threads_per_worker=1,
+                    processes=processes,
+                    dashboard_address=None,
+                )
+        finally:
+            if restore is not None:
+                signal.signal(signal.SIGINT, restore)
         self.client = Client(self.cluster)
 
     @property
@@ -562,6 +571,10 @@ class Cluster:
         self.client.close()
         if self.cluster is not None:
             self.cluster.close()
+
+
+def _main_thread() -> bool:
+    return threading.current_thread() is threading.main_thread()
 
 
 def _completed(
