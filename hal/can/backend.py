@@ -615,10 +615,8 @@ class CanBackend(Backend):
     def _open(self) -> None:
         loop = self._loop_given
         if loop is None and self.options.use_event_loop:
-            try:
+            with contextlib.suppress(RuntimeError):  # no loop running in this thread
                 loop = asyncio.get_running_loop()
-            except RuntimeError:
-                loop = None
         self.loop = loop
         self._wall = WallClock.capture()
         self._opened_ns = monotonic_ns()
