@@ -50,12 +50,16 @@ innovations:
   CUSUM on correlated residuals drifts: each residual is divided by the square root of
   its long-run variance factor (1 + rho) / (1 - rho) (AR(1)), rho learnt online.
 - Until the statistics have learnt from ``alarm_arm_updates`` updates in motion (the
-  time to learn ``m`` and the tail's first exceedances) the transient test holds the
-  prior's scale (m = 1) with the heaviest tail posd has met on a real vehicle,
-  ``WARM_UP_TAIL_INDEX`` (Hill estimates of whole drives: the Husky 0.73, the RAV4 0.79):
-  t = u (0.01 / alpha)^0.8, 636 at 10 Hz. Early changes beyond any vehicle's normal (an
-  encoder that stops, a wheel spinning 20 %) are still reported; the CUSUM runs on the
-  filter's own innovation variance (or the learnt one where larger).
+  time to learn the tail's first exceedances) the transient test assumes the heaviest
+  tail posd has met on a real vehicle, ``WARM_UP_TAIL_INDEX`` (Hill estimates of whole
+  drives: the Husky 0.73, the RAV4 0.79): t = u m (0.01 / alpha)^0.8, 636 m at 10 Hz
+  (``m`` learnt from the first update, robust to spikes). Early changes beyond any
+  vehicle's normal (an encoder that stops, a wheel spinning 20 %) are still reported;
+  the CUSUM runs on the filter's own innovation variance (or the learnt one where
+  larger).
+- At rest only the gyro turns: the zero-velocity update's gyro row goes through the
+  same tests (its own statistics, armed at once), a bias that moved while driving is
+  named at the next stop (``error_model._rest_gyro_alarm``).
 """
 
 from __future__ import annotations
@@ -303,7 +307,8 @@ def alarm_step(
     cusum_residual = residual
     if not armed:
         ratio = EXCEEDANCE_PROBABILITY / alpha
-        threshold = max(threshold, exceedance_level() * ratio**WARM_UP_TAIL_INDEX)
+        warm_up = exceedance_level() * stats.scale * ratio**WARM_UP_TAIL_INDEX
+        threshold = max(threshold, warm_up)
         # the CUSUM against the filter's own innovation variance, or the learnt one
         # when that is larger (never more sensitive than a consistent filter's)
         cusum_residual = innovation / math.sqrt(max(stats.scale, 1.0) * innovation_variance)

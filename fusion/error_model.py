@@ -497,14 +497,21 @@ class AlarmEvidence(NamedTuple):
     right_still_ticks: int = 0
     gyro_frozen_ticks: int = 0  # ticks in a row the gyro value did not move
     last_yaw_rate: float = math.nan  # the last valid frame's (prefiltered) yaw rate, rad/s
+    excursion_ticks: int = 0  # the vote's sums since the alarm CUSUM left zero
+    excursion_gyro_rps: float = 0.0
+    excursion_wheels_rps: float = 0.0
 
-    def next_period(self) -> AlarmEvidence:
-        """The run counters only (a new update period)."""
+    def next_period(self, excursion: bool) -> AlarmEvidence:
+        """The run counters only (a new update period), and the excursion's sums while
+        the CUSUM is above zero (``excursion``)."""
         return AlarmEvidence(
             left_still_ticks=self.left_still_ticks,
             right_still_ticks=self.right_still_ticks,
             gyro_frozen_ticks=self.gyro_frozen_ticks,
             last_yaw_rate=self.last_yaw_rate,
+            excursion_ticks=self.excursion_ticks if excursion else 0,
+            excursion_gyro_rps=self.excursion_gyro_rps if excursion else 0.0,
+            excursion_wheels_rps=self.excursion_wheels_rps if excursion else 0.0,
         )
 
 
@@ -569,6 +576,8 @@ class FilterState(NamedTuple):
     heading_alarm: AlarmStatistics = AlarmStatistics()
     alarm_clear: int = 0  # Eq. 11 updates in a row without an alarm
     alarm_evidence: AlarmEvidence = AlarmEvidence()
+    rest_alarm: AlarmStatistics = AlarmStatistics()  # the zero-velocity update's gyro row
+    rest_alarm_clear: int = 0
 
 
 class FusionOutput(NamedTuple):
@@ -1234,6 +1243,8 @@ def step(
     suspicion = state.suspicion
     heading_alarm = state.heading_alarm
     alarm_clear = state.alarm_clear
+    rest_alarm = state.rest_alarm
+    rest_alarm_clear = state.rest_alarm_clear
     evidence = _alarm_evidence(
         state.alarm_evidence,
         frame,
@@ -1309,7 +1320,12 @@ def step(
                     evidence,
                     watch,
                 )
-        evidence = evidence.next_period()
+            elif st.source == "zero_velocity":
+                open_events, rest_alarm, rest_alarm_clear = _rest_gyro_alarm(
+                    consts, st, at_rest, rest_alarm, rest_alarm_clear, open_events, events
+                )
+        climbing = heading_alarm.positive > 0.0 or heading_alarm.negative > 0.0
+        evidence = evidence.next_period(climbing)
         if fuse_rest:
             rest = _NO_REST
         if (
@@ -1375,6 +1391,8 @@ def step(
         heading_alarm,
         alarm_clear,
         evidence,
+        rest_alarm,
+        rest_alarm_clear,
     )
     pose = Pose2D(
         frame.t_ns, solutions.x_e, solutions.y_e, solutions.theta_g + yaw_rate * heading_delay_s
@@ -1479,6 +1497,73 @@ accelerometer's 3.9 mg code, 1 mg of noise, ~0.01 m/s^2 over ten ticks)"""
 _ALONG_SIGMAS = 3.0  # the wheels' travel against the accelerometer's names ahead/behind
 
 
+def _rest_gyro_alarm(
+    consts: _TickConstants,
+    st: UpdateStatus,
+    at_rest: bool,
+    stats: AlarmStatistics,
+    clear: int,
+    open_events: OpenEvents,
+    events: list[ChangeEvent],
+) -> tuple[OpenEvents, AlarmStatistics, int]:
+    """At rest only the gyro turns: the zero-velocity update's gyro row (the mean rate
+    less the bias estimate, against its variance R + P_bg) through the same alarm tests
+    (:func:`fusion.change_detection.alarm_step`, its own statistics, armed at once: the
+    gyro noise at rest is the sensor's, which the filter models), a ``gyro_bias_change``
+    named with its size when one fires."""
+    params = consts.params
+    n = len(st.innovation)
+    # the rows: the speed (at rest) first, then the gyro if it was valid all along, then
+    # the accelerometer's two (see _update_and_feed_back)
+    if at_rest and n in (2, 4):
+        row = 1
+    elif not at_rest and n in (1, 3):
+        row = 0
+    else:
+        return open_events, stats, clear
+    nu = st.innovation[row]
+    s_g = st.innovation_variance[row]
+    alpha = params.alarm_rate_per_min * consts.period_ticks * consts.dt / 60.0
+    stats, verdict = alarm_step(
+        stats,
+        nu * nu / s_g,
+        nu,
+        s_g,
+        alpha,
+        learn=True,
+        arm_updates=0,
+        memory_updates=params.alarm_memory_updates,
+    )
+    if not (verdict.transient or verdict.sustained):
+        clear += 1
+        if clear >= params.event_clear_updates:
+            open_events, ev = open_events.close("gyro_bias_change", st.t_ns)
+            if ev is not None:
+                events.append(ev)
+        return open_events, stats, clear
+    test = (
+        f"NIS {nu * nu / s_g:.1f} above the alarm threshold {verdict.threshold:.1f}"
+        if verdict.transient
+        else f"CUSUM +{verdict.cusum_positive:.1f}/-{verdict.cusum_negative:.1f} sigma crossed "
+        "its threshold"
+    )
+    size = math.degrees(nu)
+    open_events, ev = open_events.open(
+        "gyro_bias_change",
+        "zero_velocity",
+        st.t_ns,
+        f"the gyro: standing still it reads {size:+.3f} deg/s beyond its bias estimate "
+        f"(sigma {math.degrees(math.sqrt(s_g)):.3f}); zero-velocity update, {test} "
+        f"({params.alarm_rate_per_min:g} false alarms/min on normal data)",
+        "gyro",
+        size,
+        "deg/s",
+    )
+    if ev is not None:
+        events.append(ev)
+    return open_events, stats, 0
+
+
 def _alarm_evidence(
     ev: AlarmEvidence,
     frame: SensorFrame,
@@ -1515,6 +1600,7 @@ def _alarm_evidence(
         change = abs(frame.yaw_rate_rps - ev.last_yaw_rate)
         frozen = ev.gyro_frozen_ticks + 1 if change < 0.01 * params.gyro_resolution_rps else 0
     vote_ticks, vote_gyro, vote_wheels = ev.vote_ticks, ev.vote_gyro_rps, ev.vote_wheels_rps
+    excursion = (ev.excursion_ticks, ev.excursion_gyro_rps, ev.excursion_wheels_rps)
     speed_lp = watch.speed_lp_mps
     if (
         wheels_ok
@@ -1527,9 +1613,12 @@ def _alarm_evidence(
         < plausibility.VOTE_STEADY_TURN_RPS2 * dt
     ):
         accel_rate = frame.accel_y_mps2 / speed_lp
+        g = frame.yaw_rate_rps - accel_rate
+        wh = (frame.d_right_m - frame.d_left_m) / (track * dt) - accel_rate
         vote_ticks += 1
-        vote_gyro += frame.yaw_rate_rps - accel_rate
-        vote_wheels += (frame.d_right_m - frame.d_left_m) / (track * dt) - accel_rate
+        vote_gyro += g
+        vote_wheels += wh
+        excursion = (excursion[0] + 1, excursion[1] + g, excursion[2] + wh)
     return AlarmEvidence(
         travel_left,
         travel_right,
@@ -1542,30 +1631,50 @@ def _alarm_evidence(
         right_still,
         frozen,
         frame.yaw_rate_rps if gyro_ok else ev.last_yaw_rate,
+        *excursion,
     )
 
 
 def _period_vote(
-    evidence: AlarmEvidence, watch: plausibility.PlausibilityState | None, period_ticks: int
+    evidence: AlarmEvidence,
+    watch: plausibility.PlausibilityState | None,
+    period_ticks: int,
+    excursion: bool = False,
 ) -> tuple[str | None, float, str]:
-    """Which of the gyro and the wheels moved this period against the lateral
-    accelerometer's a_y / v (the period's mean less the monitor's 20 s average, in which
-    the sensors' constant biases cancel): ("gyro" | "wheels" | None, how far it moved in
-    rad/s, the evidence in words)."""
+    """Which of the gyro and the wheels moved this period (``excursion``: since the alarm
+    CUSUM left zero) against the lateral accelerometer's a_y / v (the window's mean less
+    the monitor's 20 s average, in which the sensors' constant biases cancel): ("gyro" |
+    "wheels" | None, how far it moved in rad/s, the evidence in words). The bound is
+    ``_PERIOD_VOTE_MIN_RPS`` for one period, shrinking as 1 / sqrt(periods) over a longer
+    window, to the monitor's own ``VOTE_MIN_RPS``."""
+    if excursion:
+        n, sum_gyro, sum_wheels = (
+            evidence.excursion_ticks,
+            evidence.excursion_gyro_rps,
+            evidence.excursion_wheels_rps,
+        )
+    else:
+        n, sum_gyro, sum_wheels = (
+            evidence.vote_ticks,
+            evidence.vote_gyro_rps,
+            evidence.vote_wheels_rps,
+        )
     if (
         watch is None
         or watch.vote_motion_s < plausibility.VOTE_READY_S
-        or evidence.vote_ticks < max(1, period_ticks // 2)
+        or n < max(1, period_ticks // 2)
     ):
         return None, 0.0, ""
-    n = evidence.vote_ticks
-    moved_gyro = evidence.vote_gyro_rps / n - watch.gyro_vote_slow_rps
-    moved_wheels = evidence.vote_wheels_rps / n - watch.wheels_vote_slow_rps
+    moved_gyro = sum_gyro / n - watch.gyro_vote_slow_rps
+    moved_wheels = sum_wheels / n - watch.wheels_vote_slow_rps
+    window = f"its last {n} ticks of steady motion" if excursion else "this period"
     words = (
-        f"against the lateral accelerometer's a_y/v over this period the gyro moved "
+        f"against the lateral accelerometer's a_y/v over {window} the gyro moved "
         f"{math.degrees(moved_gyro):+.2f} deg/s, the wheels {math.degrees(moved_wheels):+.2f} deg/s"
     )
-    bound = _PERIOD_VOTE_MIN_RPS
+    bound = max(
+        plausibility.VOTE_MIN_RPS, _PERIOD_VOTE_MIN_RPS / math.sqrt(n / max(1, period_ticks))
+    )
     if abs(moved_gyro) > bound and abs(moved_gyro) > 2.0 * abs(moved_wheels):
         return "gyro", moved_gyro, words
     if abs(moved_wheels) > bound and abs(moved_wheels) > 2.0 * abs(moved_gyro):
@@ -1656,9 +1765,14 @@ def _heading_alarm(
     travel = {"left_wheel": evidence.travel_left_m, "right_wheel": evidence.travel_right_m}
     resolution = params.wheel_resolution_m
     extra_m = abs(nu) * track
-    vote, moved, vote_words = _period_vote(evidence, watch, consts.period_ticks)
-    if vote is None and verdict.sustained and watch is not None:
-        vote, moved, vote_words = plausibility.heading_drift_culprit(watch)
+    if verdict.sustained:
+        vote, moved, vote_words = _period_vote(
+            evidence, watch, consts.period_ticks, excursion=True
+        )
+        if vote is None and watch is not None:
+            vote, moved, vote_words = plausibility.heading_drift_culprit(watch)
+    else:
+        vote, moved, vote_words = _period_vote(evidence, watch, consts.period_ticks)
     if (left_still and nu > 0) or (right_still and nu < 0):
         component = "left_wheel" if left_still else "right_wheel"
         other = "right_wheel" if left_still else "left_wheel"

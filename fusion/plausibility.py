@@ -11,7 +11,8 @@ wheels are the reference: they are the one sensor the filter cannot run without.
 
 Two tests per sensor, each with a stated physical bound rather than a tuned threshold:
 
-- **stuck**: the value has not changed by a single bit for ``STUCK_S`` (3 s) while the
+- **stuck**: the value has not changed (beyond a few ulps of the prefilter's rounding,
+  ``SAME_VALUE_TOLERANCE``) for ``STUCK_S`` (3 s) while the
   motion the sensor must see, as the wheels give it (low-passed over 0.5 s, and after
   ``SETTLE_S`` of the run, so that the low pass's own lag does not count), *changed* by
   more than a live
@@ -71,6 +72,10 @@ VOTE_READY_S = 3.0  # motion needed before the slow average means anything
 VOTE_STEADY_ACCEL_MPS2 = 0.2
 VOTE_STEADY_TURN_RPS2 = 0.1
 VOTE_MIN_RPS = 0.01  # 0.6 deg/s: below it the accelerometer's rounding decides
+SAME_VALUE_TOLERANCE = 1e-9
+"""relative: a prefiltered constant code settles on its value only to a few ulps (the
+IIR's rounding can cycle in the last bits for ever), so "unchanged" allows 1e-9 of it
+(nine orders below any sensor's resolution: a 10-bit accelerometer's code is 0.4 %)"""
 SPEED_TAU_S = 0.5  # low pass of the wheels' speed and turn rate (a count of dither per
 # tick is a large instantaneous rate on a narrow track)
 
@@ -132,7 +137,7 @@ def _watch(
 ) -> ChannelWatch:
     if not valid or not math.isfinite(value):
         return ChannelWatch()
-    if value != watch.value:
+    if abs(value - watch.value) > SAME_VALUE_TOLERANCE * max(1.0, abs(value)):
         return ChannelWatch(value, 0.0)
     unchanged_s = watch.unchanged_s + dt
     if unchanged_s < SETTLE_S:

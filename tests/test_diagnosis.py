@@ -117,3 +117,12 @@ def test_encoder_stop_is_named_as_that_encoder(simulate) -> None:
     assert first is not None and first["cause"] == "encoder_stopped"
     assert first["component"] == case["event"]["component"]
     assert case["latency_s"] <= 0.2
+
+
+def test_dead_accelerometer_is_named(simulate) -> None:
+    # its codes read 0 g for good: the plausibility monitor's stuck test (a prefiltered
+    # constant settles only to a few ulps: fusion.plausibility.SAME_VALUE_TOLERANCE)
+    case = simulate("accel_dead", 1)
+    first = case["first_alarm"]
+    assert first is not None and first["cause"] == "accelerometer_stuck"
+    assert first["component"] == "accelerometer"
