@@ -137,8 +137,8 @@ def _watch(
 ) -> ChannelWatch:
     if not valid or not math.isfinite(value):
         return ChannelWatch()
-    if abs(value - watch.value) > SAME_VALUE_TOLERANCE * max(1.0, abs(value)):
-        return ChannelWatch(value, 0.0)
+    if not abs(value - watch.value) <= SAME_VALUE_TOLERANCE * max(1.0, abs(value)):
+        return ChannelWatch(value, 0.0)  # (also the first value: watch.value is NaN)
     unchanged_s = watch.unchanged_s + dt
     if unchanged_s < SETTLE_S:
         return ChannelWatch(value, unchanged_s)
