@@ -66,7 +66,7 @@ DIAGNOSTICS = "/diagnostics"
 PIPELINE_DIAGNOSTICS = frozenset({"posd.sensor", "posd.fusion"})
 """/diagnostics sources the replayed pipeline writes anew; the others (daemon, HAL, bus,
 sampler, MCAP writer) are copied from the recorded log"""
-BLOCK_TICKS = 2048
+BLOCK_TICKS = 256
 """ticks per block of the bulk sensor stage (memory stays bounded on any log length)"""
 
 
@@ -117,14 +117,11 @@ def replay_geometry(config: Any, recorded: Any) -> VehicleGeometry:
     from hal.errors import HalError
     from hal.registry import create_backend
 
-    backend = None
-    if config.vehicle is None and recorded.vehicle is None:
-        try:
-            backend = create_backend(recorded.hal)  # validates options, opens nothing
-        except HalError as exc:
-            raise AuditError(
-                f"cannot get the vehicle geometry of the recorded backend: {exc}"
-            ) from None
+    try:  # validates the options, opens nothing
+        backend = None if config.vehicle or recorded.vehicle else create_backend(recorded.hal)
+    except HalError as exc:
+        why = f"cannot get the vehicle geometry of the recorded backend: {exc}"
+        raise AuditError(why) from None
     geometry = vehicle_geometry((config, recorded), backend)
     if geometry is None:
         raise AuditError(
@@ -211,29 +208,31 @@ def raw_ticks(
     for one in logs:
         if not any(map(is_raw_sample_topic, one.topics())):
             raise AuditError(f"{one.path}: no /raw/* topics to replay from")
-    extras = set(extra_topics)
     tick: RawTick | None = None
     other: list[tuple[str, int, bytes]] = []
     total = sum(_size(one) for one in logs)
     done = 0
     for one in logs:
-        topics = [t for t in one.topics() if is_raw_sample_topic(t)] + list(extra_topics)
+        # per topic: an extra topic (None), a counter (True) or a code (False)
+        kinds: dict[str, bool | None] = {
+            t: t.startswith("/raw/counter/") for t in one.topics() if is_raw_sample_topic(t)
+        }
+        kinds.update(dict.fromkeys(extra_topics))
 
         def step(n: int, _total: int, base: int = done) -> None:
             assert progress is not None
             progress(base + n, total)
 
-        for batch in one.message_batches(topics, progress=None if progress is None else step):
+        for batch in one.message_batches(kinds, progress=None if progress is None else step):
             for topic, log_time, _publish_time, payload in batch:
-                if topic in extras:
+                counter = kinds[topic]
+                if counter is None:
                     other.append((topic, log_time, payload))
                     continue
                 try:
                     msg = loads(payload)
                     index = msg["tick"]
-                    t_ns = msg["t_ns"]
-                    if not topic.startswith("/raw/counter/"):  # a code: plus its age
-                        t_ns += msg.get("age_ns", 0)
+                    t_ns = msg["t_ns"] if counter else msg["t_ns"] + msg.get("age_ns", 0)
                 except (ValueError, KeyError, TypeError) as exc:
                     raise _bad_payload(one, topic, exc) from None
                 if tick is None or index != tick.index:
@@ -298,34 +297,14 @@ def recorded_snapshots(path: str | Path) -> Iterator[tuple[Tick, Snapshot]]:
 # -- stepping -----------------------------------------------------------------------------
 
 
-class _Reopenings:
-    """The recorded ``backend reopened`` diagnostics (``posd.hal``): the daemon forgot
-    the counters' last travel when the device came back, so the replay resets them at
-    the first tick at or after each one's time. ``offset_ns``: monotonic -> wall (the
-    diagnostics' log times are wall times)."""
-
-    def __init__(self, offset_ns: int) -> None:
-        self.offset_ns = offset_ns
-        self._times: list[int] = []
-
-    def note(self, log_time: int, diagnostic: dict[str, Any]) -> None:
-        if diagnostic.get("name", "") == "posd.hal" and "reopened" in diagnostic.get("message", ""):
-            self._times.append(log_time)
-
-    def due(self, t_ns: int) -> bool:
-        """Whether a reset falls due at the tick at monotonic ``t_ns`` (taken once)."""
-        times, wall_t = self._times, t_ns + self.offset_ns
-        due = False
-        while times and times[0] <= wall_t:
-            times.pop(0)
-            due = True
-        return due
-
-
 class _Replay:
     """The replay's loop: the recorded ticks through the pipeline (made at the first
     tick), the recorded states kept for the comparison, the recorded diagnostics noted
-    (and, with ``writer``, copied there with the pass-through topics)."""
+    (and, with ``writer``, copied there with the pass-through topics).
+
+    A recorded ``backend reopened`` diagnostic (``posd.hal``): the daemon forgot the
+    counters' last travel when the device came back, so the replay resets them at the
+    first tick at or after its (wall) time."""
 
     def __init__(
         self, log: McapLog, make: Any, wall: WallClock, writer: _ReplayWriter | None
@@ -333,7 +312,8 @@ class _Replay:
         self.log = log
         self.make = make
         self.writer = writer
-        self.reopenings = _Reopenings(wall.offset_ns)
+        self.offset_ns = wall.offset_ns
+        self.reopened: list[int] = []
         self.comparison = _StateComparison(log)
         self.pipeline: Pipeline | None = None
 
@@ -346,15 +326,20 @@ class _Replay:
             elif topic == DIAGNOSTICS:
                 try:
                     diag = loads(payload)
-                    name = diag.get("name", "")
-                except (ValueError, AttributeError) as exc:
+                    name, text = diag.get("name", ""), diag.get("message", "")
+                    if name == "posd.hal" and "reopened" in text:
+                        self.reopened.append(log_time)
+                except (ValueError, AttributeError, TypeError) as exc:
                     raise _bad_payload(self.log, topic, exc) from None
-                self.reopenings.note(log_time, diag)
                 if writer is not None and name not in PIPELINE_DIAGNOSTICS:
                     writer.write(topic, log_time, payload)
             elif writer is not None:
                 writer.write(topic, log_time, payload)
-        return self.reopenings.due(tick.t_ns)
+        times, limit, due = self.reopened, tick.t_ns + self.offset_ns, 0
+        while due < len(times) and times[due] <= limit:
+            due += 1
+        del times[:due]
+        return due > 0
 
     def steps(self, ticks: Iterator[RawTick]) -> Iterator[tuple[int, int, list[Any]]]:
         """``(tick index, tick time ns, the pipeline's records)`` per replayed tick."""
@@ -433,21 +418,12 @@ def same_values(a: Any, b: Any) -> bool:
     return bool(a == b)
 
 
-def _tick_of(payload: bytes) -> int:
-    """The ``tick`` field of a posd JSON message without decoding the rest: the digits
-    between ``"tick":`` and the next ``,``; the whole message is decoded when they are
-    not exactly an integer's digits."""
-    at = payload.find(b'"tick":')
-    if at >= 0:
-        at += 7
-        end = payload.find(b",", at)
-        digits = payload[at:end]
-        if end > at and (digits.isdigit() or (digits[:1] == b"-" and digits[1:].isdigit())):
-            return int(digits)
-    tick = loads(payload)["tick"]
-    if type(tick) is not int:
-        raise TypeError(f"tick {tick!r} is not an integer")
-    return tick
+def _tick_of(payload: bytes) -> Any:
+    """The ``tick`` field of a posd JSON message: the digits after ``"tick":`` up to the
+    next ``,`` (how posd writes it), else from the decoded message."""
+    at = payload.find(b'"tick":') + 7
+    digits = payload[at : payload.find(b",", at)]
+    return int(digits) if at > 6 and digits.isdigit() else loads(payload)["tick"]
 
 
 def _wrap(angle: float) -> float:
@@ -566,15 +542,13 @@ class _ReplayWriter:
             enc = encoder_for_topic(topic)
             if enc is None:
                 raise AuditError(f"no encoder for topic {topic}")
-            sid = self._schemas.get(enc.schema_name)
-            if sid is None:
-                sid = self._writer.register_schema(
-                    enc.schema_name, enc.schema_encoding, enc.schema_data
+            name, writer = enc.schema_name, self._writer
+            if name not in self._schemas:
+                self._schemas[name] = writer.register_schema(
+                    name, enc.schema_encoding, enc.schema_data
                 )
-                self._schemas[enc.schema_name] = sid
-            cid = self._channels[topic] = self._writer.register_channel(
-                topic, enc.message_encoding, sid
-            )
+            cid = writer.register_channel(topic, enc.message_encoding, self._schemas[name])
+            self._channels[topic] = cid
         return cid
 
     def write(self, topic: str, log_time: int, message: Any) -> None:
@@ -588,12 +562,9 @@ class _ReplayWriter:
 
 
 def default_out(log_path: Path) -> Path:
-    base = log_path.with_name(f"{log_path.stem}-replay.mcap")
-    k = 2
-    out = base
+    out, k = log_path.with_name(f"{log_path.stem}-replay.mcap"), 2
     while out.exists():
-        out = log_path.with_name(f"{log_path.stem}-replay-{k}.mcap")
-        k += 1
+        out, k = log_path.with_name(f"{log_path.stem}-replay-{k}.mcap"), k + 1
     return out
 
 
@@ -768,10 +739,9 @@ def replay_log(
     log = McapLog.open(log_path, full_pass=False)
     more = [McapLog.open(p, full_pass=False) for p in continued]
     recorded = recorded_config(log)
+    started = log.posd_metadata().get("wall_at_start_ns")
     for other_log in more:
-        if other_log.posd_metadata().get("wall_at_start_ns") != log.posd_metadata().get(
-            "wall_at_start_ns"
-        ):
+        if other_log.posd_metadata().get("wall_at_start_ns") != started:
             raise AuditError(
                 f"{other_log.path}: not from the same run as {log.path} (another start time)"
             )
