@@ -110,7 +110,12 @@ def test_inspect_json_agrees_with_the_mcap_reader(logs: dict[str, Path]) -> None
     assert rep["messages"] == len(back.messages)
     by_topic = {t["topic"]: t for t in rep["topics"]}
     for topic in ("/daq/timing", "/estimate/state", "/raw/counter/enc_rl", "/truth/pose"):
-        assert by_topic[topic]["rate_hz"] == pytest.approx(100.0, rel=0.03), topic
+        # the rate over the topic's own span (a loaded machine misses slots, so it is
+        # below 100 Hz by what was missed); the median interval is the tick period
+        ts = sorted(m.log_time for m in back.by_topic(topic))
+        expected = (len(ts) - 1) / ((ts[-1] - ts[0]) / 1e9)
+        assert by_topic[topic]["rate_hz"] == pytest.approx(expected, rel=1e-9), topic
+        assert 0.0 < by_topic[topic]["rate_hz"] <= 101.0, topic
         assert by_topic[topic]["median_interval_ms"] == pytest.approx(10.0, abs=0.5)
     times = [m.log_time for _t, m in back.messages]
     assert rep["duration_s"] == pytest.approx((max(times) - min(times)) / 1e9)
@@ -147,7 +152,10 @@ def test_inspect_text_lists_change_events(logs: dict[str, Path]) -> None:
         assert d["message"] in out
     assert "fault      yaw_rate (gyro_z) invalid: saturated" in out
     assert any("gyro_invalid" in d["message"] for d in changes)
-    assert any("slip" in d["message"] for d in changes)  # the stopped encoder
+    # the stopped encoder is named as such, and which one
+    assert any(
+        "encoder_stopped" in d["message"] and "the left wheel" in d["message"] for d in changes
+    )
 
 
 def test_inspect_a_killed_log(logs: dict[str, Path]) -> None:
