@@ -256,8 +256,8 @@ def measure_classes(seconds: float = 5.0, repeats: int = 7) -> dict[str, dict[st
     """us per message to build and to encode real ``/estimate/state``, ``/daq/timing``
     and ``/raw/counter/*`` messages as each candidate class (dict of a TypedDict,
     msgspec Struct, dataclass, pydantic model) with each codec: the median over the
-    messages, then the median of ``repeats`` passes (how daq.messages chose). msgspec
-    is not a posd dependency: ``pip install msgspec`` for its rows."""
+    messages, then the median of ``repeats`` passes (how daq.messages chose). Needs
+    msgspec, which is not a posd dependency (``pip install msgspec``)."""
     import dataclasses
     import json as stdlib_json
 

@@ -287,10 +287,6 @@ class McapLogWriter:
         if self._file is not None:
             self._register(self._file, channel)
 
-    @property
-    def topics(self) -> list[str]:
-        return list(self._channels)
-
     # -- files -------------------------------------------------------------------------
 
     @property
@@ -351,12 +347,6 @@ class McapLogWriter:
         channel.channel_id = opened.writer.register_channel(
             channel.topic, enc.message_encoding, schema_id, channel.metadata
         )
-
-    def add_metadata(self, name: str, data: Mapping[str, str]) -> None:
-        """Add a metadata record to the current file and every later one."""
-        self.metadata[name] = dict(data)
-        if self._file is not None:
-            self._file.writer.add_metadata(name, dict(data))
 
     # -- writing -----------------------------------------------------------------------
 
@@ -621,12 +611,6 @@ class McapLogWriter:
         except OSError as exc:
             self._io_failed(exc)
         self._closed = True
-
-    def __enter__(self) -> McapLogWriter:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
 
 
 @dataclass
