@@ -17,6 +17,7 @@ accelerometer hold their last filtered value while invalid.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -27,6 +28,7 @@ from hal.types import ChannelKind, Role
 
 _WHEELS = (Role.LEFT_WHEEL, Role.RIGHT_WHEEL)
 _FILTERED = (Role.YAW_RATE, Role.ACCEL_X, Role.ACCEL_Y)
+_ROLES: dict[object, Role] = {r.value: r for r in Role}
 
 
 @dataclass
@@ -48,6 +50,19 @@ class TickBlock:
     t_ns: list[int] = field(default_factory=list)
     reset: list[bool] = field(default_factory=list)
     roles: dict[Role, RoleColumns] = field(default_factory=dict)
+
+    def add(self, pos: int, counter: bool, message: dict[str, Any]) -> None:
+        """A recorded ``/raw/counter/*`` (``counter``) or ``/raw/adc|code/*`` message
+        of the block's tick ``pos`` (raises KeyError or ValueError for another)."""
+        role = _ROLES.get(message["role"]) or Role(message["role"])
+        cols = self.roles.get(role)
+        if cols is None:
+            kind = ChannelKind.COUNTER if counter else ChannelKind.CODE
+            cols = self.roles[role] = RoleColumns(kind)
+        cols.value.append(message["travel_m" if cols.kind is ChannelKind.COUNTER else "value"])
+        cols.t_ns.append(message["t_ns"])
+        cols.valid.append(message["valid"])
+        cols.pos.append(pos)
 
 
 class BulkSensorStage:

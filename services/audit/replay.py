@@ -42,7 +42,7 @@ from typing import Any
 from orjson import loads
 
 from daq import messages as m
-from daq.bulk import BulkSensorStage, RoleColumns, TickBlock
+from daq.bulk import BulkSensorStage, TickBlock
 from daq.pipeline import (
     RECORDS_ALL,
     RECORDS_STATE,
@@ -361,24 +361,12 @@ class _Replay:
 
     def _block(self, ticks: list[RawTick]) -> Iterator[tuple[int, int, list[Any]]]:
         block = TickBlock()
-        roles: dict[Role, RoleColumns] = block.roles
         for k, tick in enumerate(ticks):
             block.reset.append(self._recorded(tick))
             block.t_ns.append(tick.t_ns)
             for topic, msg in tick.samples:
                 try:
-                    role = _ROLES.get(msg["role"]) or Role(msg["role"])
-                    cols = roles.get(role)
-                    if cols is None:
-                        counter = topic.startswith("/raw/counter/")
-                        kind = ChannelKind.COUNTER if counter else ChannelKind.CODE
-                        cols = roles[role] = RoleColumns(kind)
-                    cols.value.append(
-                        msg["travel_m"] if cols.kind is ChannelKind.COUNTER else msg["value"]
-                    )
-                    cols.t_ns.append(msg["t_ns"])
-                    cols.valid.append(msg["valid"])
-                    cols.pos.append(k)
+                    block.add(k, topic.startswith("/raw/counter/"), msg)
                 except (ValueError, KeyError, TypeError) as exc:
                     raise _bad_payload(self.log, topic, exc) from None
         if self.pipeline is None:
@@ -391,9 +379,6 @@ class _Replay:
         process_frame = self.pipeline.process_frame
         for tick, frame in zip(ticks, frames, strict=True):
             yield tick.index, tick.t_ns, process_frame(tick.index, frame)
-
-
-_ROLES: dict[object, Role] = {r.value: r for r in Role}
 
 
 # -- the comparison -----------------------------------------------------------------------
@@ -638,23 +623,25 @@ class ReplayResult:
             f"  replayed      {self.ticks} ticks ({self.log_seconds:.2f} s of log) from the raw "
             f"topics in {self.wall_seconds:.2f} s: {self.speedup:.1f}x real time",
         ]
-        if not self.recorded_config:
-            lines.append(
-                "  note          channels and tick rate are the recorded ones ([hal] and "
-                "daq.rate_hz of the config are not used)"
-            )
-        if self.continuation:
-            lines.append(
-                "  note          this file continues a rotated log (no /estimate/start, first "
-                "tick > 0): the filter starts afresh here, so it cannot match the recording"
-            )
-        if not self.file_complete:
-            lines.append("  note          the log was not closed (crash?): replayed what it holds")
-        if self.out is None:
-            lines.append(
-                "  note          no output file: the baselines were not re-run (they feed only "
-                "/baseline/*/pose; --out writes them)"
-            )
+        notes = [
+            (
+                not self.recorded_config,
+                "channels and tick rate are the recorded ones ([hal] and daq.rate_hz of the "
+                "config are not used)",
+            ),
+            (
+                self.continuation,
+                "this file continues a rotated log (no /estimate/start, first tick > 0): the "
+                "filter starts afresh here, so it cannot match the recording",
+            ),
+            (not self.file_complete, "the log was not closed (crash?): replayed what it holds"),
+            (
+                self.out is None,
+                "no output file: the baselines were not re-run (they feed only "
+                "/baseline/*/pose; --out writes them)",
+            ),
+        ]
+        lines += [f"  note          {text}" for shown, text in notes if shown]
         verdict = (
             "bit-identical"
             if self.identical
@@ -716,9 +703,7 @@ class _Progress:
         sys.stderr.flush()
 
     def finish(self, completed: bool) -> None:
-        """End the line; a completed pass is shown at 100 % (the file's last bytes are its
-        footer and magic, not messages)."""
-        if completed:
+        if completed:  # at 100 %: the file's last bytes are its footer, not messages
             self._last = 0.0
             self(self._total, self._total)
         sys.stderr.write("\n")
