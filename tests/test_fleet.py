@@ -4,7 +4,7 @@ The logs: ``posd run --offline`` on the virtual robot, three robots by ``mcap.ro
 (``alpha`` twice, ``beta``, ``gamma`` rotated into six files), a copy of beta's log cut
 short (recovered), a corrupt file and a foreign MCAP. The scans run on a ``LocalCluster``
 in threads where only the table matters, and on real worker processes for the command
-line with ``--config`` (the replay) and for the worker killed mid-task.
+line and for the worker killed mid-task.
 """
 
 from __future__ import annotations
@@ -195,23 +195,6 @@ def test_scan_with_config_replays_every_log(fleet: Fleet, tmp_path: Path) -> Non
         assert not list((fleet.logs / d).glob("*replay*"))  # nothing written beside the logs
 
 
-def test_killed_worker_is_retried_and_each_log_is_once(fleet: Fleet, tmp_path: Path) -> None:
-    marker = tmp_path / "killed-once"
-    out = tmp_path / "fleet.parquet"
-    result = fleet_scan.scan(
-        [str(fleet.logs / "alpha"), str(fleet.logs / "beta")],
-        out,
-        workers=1,
-        processes=True,
-        task=functools.partial(_dies_once, marker),
-    )
-    assert marker.exists()  # the worker was killed mid-task
-    df = pd.read_parquet(out)
-    assert result.scanned == 3 and len(df) == 3 and df["log_key"].is_unique
-    assert df["ok"].all(), df["error"].tolist()
-    assert sorted(df["robot_id"]) == ["alpha", "alpha", "beta"]
-
-
 def _interrupts(parts: Path, task: fleet_scan.LogTask, config: str | None) -> Any:
     """scan_log, slowed down; once two rows are in the table's parts, a SIGINT to the scan
     (Ctrl-C). (Files, not a list: Dask pickles the task, so a list would be a copy.)"""
@@ -368,31 +351,43 @@ def test_weighted_trend_recovers_a_slope() -> None:
 
 
 @pytest.mark.slow
-def test_cli_scan_on_a_separate_scheduler_and_worker(
+def test_separate_scheduler_and_worker_processes(
     fleet: Fleet, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    """``posd fleet scan --scheduler`` against ``dask scheduler`` and ``dask worker``
-    processes started here (the same code path as a real cluster)."""
+    """``dask scheduler`` and ``dask worker`` (with its nanny) started here as their own
+    processes, the code path of a real cluster: a worker process killed mid-task is
+    retried by Dask and the table holds every log once; then ``posd fleet scan
+    --scheduler`` from the command line."""
     dask = str(Path(sys.executable).with_name("dask"))
     info = tmp_path / "scheduler.json"
     quiet: dict[str, Any] = {"stdout": subprocess.DEVNULL, "stderr": subprocess.DEVNULL}
+    # the scheduler and the worker unpickle _dies_once from this module
+    env = posd_env(PYTHONPATH=f"{ROOT / 'tests'}{os.pathsep}{ROOT}")
     started = [
         subprocess.Popen(
             [dask, "scheduler", "--port", "0", "--no-dashboard", "--scheduler-file", str(info)],
-            env=posd_env(), **quiet,
+            cwd=ROOT, env=env, **quiet,
         ),
         subprocess.Popen(
-            [dask, "worker", "--scheduler-file", str(info), "--nthreads", "1", "--no-nanny",
-             "--no-dashboard"],
-            cwd=ROOT, env=posd_env(), **quiet,
+            [dask, "worker", "--scheduler-file", str(info), "--nworkers", "1", "--nthreads",
+             "1", "--no-dashboard"],
+            cwd=ROOT, env=env, **quiet,
         ),
     ]  # fmt: skip
+    marker = tmp_path / "killed-once"
+    killed_out = tmp_path / "killed.parquet"
+    out = tmp_path / "beta.parquet"
     try:
         deadline = time.monotonic() + 60
         while not info.exists() and time.monotonic() < deadline:
             time.sleep(0.1)
         address = json.loads(info.read_text())["address"]
-        out = tmp_path / "beta.parquet"
+        killed = fleet_scan.scan(
+            [str(fleet.logs / "alpha"), str(fleet.logs / "beta")],
+            killed_out,
+            scheduler=address,
+            task=functools.partial(_dies_once, marker),
+        )
         code = cli.main([
             "fleet", "scan", str(fleet.logs / "beta"), str(fleet.torn), "--out", str(out),
             "--scheduler", address, "--progress",
@@ -406,6 +401,12 @@ def test_cli_scan_on_a_separate_scheduler_and_worker(
             except subprocess.TimeoutExpired:
                 p.kill()
                 p.wait()
+    assert marker.exists(), killed.error_lines  # the worker process was killed mid-task
+    df = pd.read_parquet(killed_out)
+    assert killed.scanned == 3 and len(df) == 3 and df["log_key"].is_unique
+    assert df["ok"].all(), df["error"].tolist()
+    assert sorted(df["robot_id"]) == ["alpha", "alpha", "beta"]
+
     assert code == 0, printed.err
     assert "2 logs (2 files)" in printed.out and "on 1 workers" in printed.out
     assert "2/2 logs" in printed.err and "logs/s" in printed.err and "ETA" in printed.err

@@ -558,6 +558,10 @@ class Cluster:
                     processes=processes,
                     dashboard_address=None,
                 )
+        except (RuntimeError, OSError, TimeoutError) as exc:
+            raise FleetClusterError(
+                f"cannot start the embedded Dask cluster ({n} workers): {_one_line(exc)}"
+            ) from None
         finally:
             if restore is not None:
                 signal.signal(signal.SIGINT, restore)
