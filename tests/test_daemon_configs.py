@@ -24,7 +24,7 @@ from tests.daemon_helpers import (
 )
 from tests.mcap_helpers import validate_all
 
-CONFIGS = sorted(p.name for p in (ROOT / "configs").glob("*.toml") if p.name != "scenarios.toml")
+CONFIGS = sorted(p.name for p in (ROOT / "configs").glob("*.toml"))
 DURATION_S = "2.5"
 
 

@@ -22,7 +22,7 @@ from hal.virtual.scenario import (
     Segment,
     SensorOptions,
     Stop,
-    builtin_paper_scenarios,
+    default_scenarios_path,
     load_scenarios,
     paper_scenarios,
 )
@@ -381,13 +381,6 @@ def test_paper_scenarios() -> None:
         assert sc.duration_s == 12.0
 
 
-def test_builtin_copy_equals_the_toml() -> None:
-    builtin = builtin_paper_scenarios()
-    for name, sc in builtin.items():
-        shipped = PAPER[name]
-        assert sc.model_dump(exclude={"description"}) == shipped.model_dump(exclude={"description"})
-
-
 def test_scenario_toml_bad_field_is_a_clear_error(tmp_path: Path) -> None:
     path = tmp_path / "bad.toml"
     path.write_text('[[scenario]]\nname = "x"\nspeed_mps = 1.0\nsteerin_deg = 5.0\n')
@@ -551,7 +544,7 @@ def test_params_reject_inconsistent_values() -> None:
 
 
 def test_every_shipped_scenario_runs() -> None:
-    scenarios = load_scenarios(Path(__file__).resolve().parents[1] / "configs" / "scenarios.toml")
+    scenarios = load_scenarios(default_scenarios_path())
     assert set(PAPER) <= set(scenarios)
     params = SimulatorParams()
     for scenario in scenarios.values():
@@ -562,7 +555,7 @@ def test_every_shipped_scenario_runs() -> None:
 
 # -- rest behaviour: stops, count dither at rest, a known gyro bias -----------------------
 
-SHIPPED = load_scenarios(Path(__file__).resolve().parents[1] / "configs" / "scenarios.toml")
+SHIPPED = load_scenarios(default_scenarios_path())
 STOPS = Scenario(
     name="stops",
     rest_s=1.0,

@@ -10,7 +10,7 @@ code channels' ``bits``; the simulator is configured to match.
 Options (``[hal.options]``, :class:`VirtualOptions`)::
 
     scenario = "paper_phi5_v1.0"   # a name from scenarios_file (default: the paper's runs)
-    scenarios_file = "configs/scenarios.toml"
+    scenarios_file = "my-scenarios.toml"   # default: hal/virtual/scenarios.toml
     seed = 0
     ideal = false                  # SimulatorParams.ideal(): no error sources
     [hal.options.params]           # SimulatorParams overrides (hal.virtual.params)

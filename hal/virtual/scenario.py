@@ -330,39 +330,19 @@ def load_scenarios(path: str | Path) -> dict[str, Scenario]:
 
 
 def default_scenarios_path() -> Path:
-    """``configs/scenarios.toml`` of the source tree (the shipped scenario file)."""
-    return Path(__file__).resolve().parents[2] / "configs" / "scenarios.toml"
-
-
-_BUILTIN_PAPER_SCENARIOS: tuple[dict[str, object], ...] = (
-    {"name": "paper_phi5_v1.0", "speed_mps": 1.0, "steering_deg": 5.0},
-    {"name": "paper_phi10_v1.0", "speed_mps": 1.0, "steering_deg": 10.0},
-    {"name": "paper_phi10_v1.5", "speed_mps": 1.5, "steering_deg": 10.0},
-)
-"""Fallback copy of the paper's three runs (Table 2), used only when
-``configs/scenarios.toml`` is not present (an installed wheel); a test keeps the two equal."""
-
-
-def builtin_paper_scenarios() -> dict[str, Scenario]:
-    out = {}
-    for entry in _BUILTIN_PAPER_SCENARIOS:
-        scenario = Scenario.model_validate(
-            {**entry, "rest_s": 2.0, "drive_s": 10.0, "start_heading_deg": 90.0}
-        )
-        out[scenario.name] = scenario
-    return out
+    """``hal/virtual/scenarios.toml``, the shipped scenario file (package data: installed
+    with the package, and not among ``configs/``, where it would pass for a runnable config)."""
+    return Path(__file__).with_name("scenarios.toml")
 
 
 def paper_scenarios() -> dict[str, Scenario]:
-    """The paper's three runs (Table 2), from ``configs/scenarios.toml`` when present."""
+    """The paper's three runs (Table 2), from the shipped scenario file."""
     path = default_scenarios_path()
-    if path.is_file():
-        loaded = load_scenarios(path)
-        missing = [name for name in PAPER_SCENARIO_NAMES if name not in loaded]
-        if missing:
-            raise ConfigError(f"{path}: missing the paper's scenario(s) {missing}")
-        return {name: loaded[name] for name in PAPER_SCENARIO_NAMES}
-    return builtin_paper_scenarios()  # installed without the source tree
+    loaded = load_scenarios(path)
+    missing = [name for name in PAPER_SCENARIO_NAMES if name not in loaded]
+    if missing:
+        raise ConfigError(f"{path}: missing the paper's scenario(s) {missing}")
+    return {name: loaded[name] for name in PAPER_SCENARIO_NAMES}
 
 
 def find_scenario(name: str | None, scenarios_file: str | Path | None, where: str) -> Scenario:
