@@ -195,6 +195,22 @@ def test_scan_with_config_replays_every_log(fleet: Fleet, tmp_path: Path) -> Non
         assert not list((fleet.logs / d).glob("*replay*"))  # nothing written beside the logs
 
 
+def test_cli_scan_on_the_embedded_cluster_of_processes(
+    fleet: Fleet, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """``posd fleet scan`` as a user runs it: a ``LocalCluster`` of worker processes."""
+    out = tmp_path / "gamma.parquet"
+    args = ["fleet", "scan", str(fleet.logs / "gamma"), "--out", str(out), "--workers", "1"]
+    assert cli.main(args) == 0
+    printed = capsys.readouterr().out
+    assert "1 logs (" in printed and "on 1 workers" in printed, printed
+    (row,) = pd.read_parquet(out).to_dict("records")
+    assert row["ok"] and row["robot_id"] == "gamma" and row["n_files"] > 2
+    assert cli.main([*args, "--resume"]) == 0  # all done: no cluster started
+    printed = capsys.readouterr().out
+    assert "0 logs (0 files)" in printed and "skipped" in printed and "(1 rows)" in printed
+
+
 def _interrupts(parts: Path, task: fleet_scan.LogTask, config: str | None) -> Any:
     """scan_log, slowed down; once two rows are in the table's parts, a SIGINT to the scan
     (Ctrl-C). (Files, not a list: Dask pickles the task, so a list would be a copy.)"""

@@ -332,6 +332,7 @@ def _fill_from_reports(row: dict[str, Any], task: LogTask, reports: Sequence[Any
     closed = all(r.closed for r in reports)
     damage = [f"{r.path}: {d}" for r in reports for d in r.damage]
     lost = sum(r.messages_lost for r in reports)
+    start: datetime | None
     if task.wall_at_start_ns is not None:
         start = datetime.fromtimestamp(task.wall_at_start_ns / 1e9, tz=UTC)
     else:
@@ -540,7 +541,7 @@ class Cluster:
         self.cluster: Any = None
         if scheduler is not None:
             try:
-                self.client = Client(scheduler, timeout="10s")
+                self.client = Client(scheduler, timeout="10s")  # type: ignore[no-untyped-call]
             except (OSError, TimeoutError, ValueError) as exc:
                 raise FleetClusterError(
                     f"--scheduler {scheduler}: cannot connect: {_one_line(exc)}"
@@ -552,7 +553,7 @@ class Cluster:
         restore = signal.signal(signal.SIGINT, signal.SIG_IGN) if _main_thread() else None
         try:
             with dask.config.set({"distributed.scheduler.allowed-failures": ALLOWED_FAILURES}):
-                self.cluster = LocalCluster(
+                self.cluster = LocalCluster(  # type: ignore[no-untyped-call]
                     n_workers=n,
                     threads_per_worker=1,
                     processes=processes,
@@ -565,14 +566,14 @@ class Cluster:
         finally:
             if restore is not None:
                 signal.signal(signal.SIGINT, restore)
-        self.client = Client(self.cluster)
+        self.client = Client(self.cluster)  # type: ignore[no-untyped-call]
 
     @property
     def workers(self) -> int:
         return len(self.client.scheduler_info().get("workers", {}))
 
     def close(self) -> None:
-        self.client.close()
+        self.client.close()  # type: ignore[no-untyped-call]
         if self.cluster is not None:
             self.cluster.close()
 
@@ -587,7 +588,7 @@ def _completed(
     """(what the future was for, its result, its exception) as each future finishes."""
     from dask.distributed import as_completed
 
-    for future in as_completed(list(futures)):
+    for future in as_completed(list(futures)):  # type: ignore[no-untyped-call]
         item = futures.pop(future)
         try:
             result, error = future.result(), None
@@ -655,52 +656,54 @@ def scan(
         shutil.rmtree(fleet_table.parts_dir(out_path), ignore_errors=True)
     todo = [p for p in paths if p not in done]
     started = time.perf_counter()
-    cluster = Cluster(scheduler, workers, processes)
     scanned = errors = 0
     log_seconds = 0.0
     error_lines: list[str] = []
     interrupted = False
     pending: list[dict[str, Any]] = []
-    try:
-        probe_futures = {
-            cluster.client.submit(probe_file, p, retries=retries, pure=False): p for p in todo
-        }
-        probes = [
-            result if error is None else Probe(path, "", 0)
-            for path, result, error in _completed(cluster.client, probe_futures)
-        ]
-        tasks = group_runs(probes)
-        bar = _Progress(len(tasks), progress)
-        futures = {
-            cluster.client.submit(
-                task, t, replay_config, key=t.dask_key, retries=retries, pure=False
-            ): t
-            for t in tasks
-        }
-        flushed = time.monotonic()
+    n_workers = 0
+    if todo:  # (nothing left to scan: no cluster)
+        cluster = Cluster(scheduler, workers, processes)
         try:
-            for t, row, error in _completed(cluster.client, futures):
-                if error is not None:
-                    row = failed_row(t, error)
-                pending.append(row)
-                scanned += 1
-                log_seconds += row.get("duration_s") or 0.0
-                if row.get("error"):
-                    errors += 1
-                    error_lines.append(str(row["error"]))
-                bar.step(bool(row.get("error")))
-                if len(pending) >= batch_rows or time.monotonic() - flushed >= batch_seconds:
-                    fleet_table.write_part(out_path, pending)
-                    pending, flushed = [], time.monotonic()
+            probe_futures = {
+                cluster.client.submit(probe_file, p, retries=retries, pure=False): p for p in todo
+            }
+            probes = [
+                result if error is None else Probe(path, "", 0)
+                for path, result, error in _completed(cluster.client, probe_futures)
+            ]
+            tasks = group_runs(probes)
+            bar = _Progress(len(tasks), progress)
+            futures = {
+                cluster.client.submit(
+                    task, t, replay_config, key=t.dask_key, retries=retries, pure=False
+                ): t
+                for t in tasks
+            }
+            flushed = time.monotonic()
+            try:
+                for t, row, error in _completed(cluster.client, futures):
+                    if error is not None:
+                        row = failed_row(t, error)
+                    pending.append(row)
+                    scanned += 1
+                    log_seconds += row.get("duration_s") or 0.0
+                    if row.get("error"):
+                        errors += 1
+                        error_lines.append(str(row["error"]))
+                    bar.step(bool(row.get("error")))
+                    if len(pending) >= batch_rows or time.monotonic() - flushed >= batch_seconds:
+                        fleet_table.write_part(out_path, pending)
+                        pending, flushed = [], time.monotonic()
+            finally:
+                bar.finish()
+        except KeyboardInterrupt:
+            interrupted = True
         finally:
-            bar.finish()
-    except KeyboardInterrupt:
-        interrupted = True
-    finally:
-        if pending:
-            fleet_table.write_part(out_path, pending)
-        n_workers = cluster.workers
-        cluster.close()
+            if pending:
+                fleet_table.write_part(out_path, pending)
+            n_workers = cluster.workers
+            cluster.close()
     merged = fleet_table.finish(out_path, with_table=resume)
     return ScanResult(
         table=str(out_path),
