@@ -271,6 +271,35 @@ def test_user_mistakes_are_one_line(
     assert message in err[0]
 
 
+def test_event_causes_are_counted_past_inspects_listing(tmp_path: Path) -> None:
+    """More events than ``posd inspect`` lists (50 a kind): the causes are still counted
+    in full, from the file's /diagnostics."""
+    from mcap.writer import Writer
+
+    from daq import messages as m
+    from services.audit.inspect import MAX_LISTED, inspect_log
+
+    path = tmp_path / "many-events.mcap"
+    texts = ["change detected: wheel_slip on wheels"] * (MAX_LISTED + 10)
+    texts += ["yaw_rate (gyro_z) invalid: saturated: code 1023 at a rail"] * (MAX_LISTED + 5)
+    texts += ["change detected: gyro_invalid on hal: samples marked invalid by the HAL"] * 3
+    with path.open("wb") as fh:
+        w = Writer(fh)
+        w.start(profile="", library="test")
+        channel = w.register_channel("/diagnostics", "json", w.register_schema("x", "", b""))
+        for i, text in enumerate(texts):
+            level = m.LOG_WARNING if "invalid" in text else m.LOG_INFO
+            name = "posd.sensor" if text.startswith("yaw_rate") else "posd.fusion"
+            payload = json.dumps({"level": level, "name": name, "message": text}).encode()
+            w.add_message(channel, i * 1000, payload, i * 1000)
+        w.finish()
+    report = inspect_log(path)
+    assert len(report.events) < len(texts)  # inspect's list is capped
+    faults, changes = fleet_scan._event_causes([report], [str(path)])
+    assert changes == {"wheel_slip": MAX_LISTED + 10, "gyro_invalid": 3}
+    assert faults == {"posd.sensor: yaw_rate invalid: saturated": MAX_LISTED + 5}
+
+
 def test_robot_id_defaults_to_the_host(tmp_path: Path) -> None:
     from services.config import load_config
 
