@@ -252,7 +252,7 @@ def test_export_csv_has_units_and_every_message(logs: dict[str, Path], tmp_path:
         with path.open(newline="") as fh:
             rows = list(csv.reader(fh))
         assert len(rows) - 1 == len(back.by_topic(topic)), topic
-        assert rows[0][0] == "log_time_ns [ns]"
+        assert rows[0][:2] == ["log_time_ns [ns]", "t_s [s]"]
     with (out / "estimate_state.csv").open(newline="") as fh:
         reader = csv.DictReader(fh)
         header = reader.fieldnames or []
@@ -267,6 +267,8 @@ def test_export_csv_has_units_and_every_message(logs: dict[str, Path], tmp_path:
     msg = back.decoded("/estimate/state")[0]
     assert float(first["x_m [m]"]) == msg["x_m"]  # repr round trip: exact
     assert int(first["log_time_ns [ns]"]) == back.by_topic("/estimate/state")[0].log_time
+    t0 = min(m.log_time for _t, m in back.messages)  # every tick logs all its topics
+    assert float(first["t_s [s]"]) == pytest.approx((int(first["log_time_ns [ns]"]) - t0) / 1e9)
     with (out / "sensor_yaw_rate.csv").open(newline="") as fh:
         assert "filtered [rad/s]" in next(csv.reader(fh))
 

@@ -161,19 +161,36 @@ def test_csv_keeps_fields_a_later_message_adds(tmp_path: Path) -> None:
     path = tmp_path / "t.csv"
     first = {"tick": 1, "missed_slots": [], "innovation": [0.5, 0.25], "a": {"b_m": 2.0}}
     f = _CsvTopic(path, "/fusion/status/x", first)
-    f.write(10, first)
-    f.write(20, {"tick": 2, "missed_slots": [3, 4], "innovation": [1.0, 2.0], "a": {"b_m": None}})
-    f.write(30, {"tick": 3, "missed_slots": [], "innovation": [1.0, 2.0, 3.0], "a": {"b_m": 1.0}})
+    f.write(10, 0.0, first)
+    second = {"tick": 2, "missed_slots": [3, 4], "innovation": [1.0, 2.0], "a": {"b_m": None}}
+    f.write(20, 1e-8, second)
+    third = {"tick": 3, "missed_slots": [], "innovation": [1.0, 2.0, 3.0], "a": {"b_m": 1.0}}
+    f.write(30, 2e-8, third)
     f.close()
     with path.open(newline="") as fh:
         rows = list(csv.reader(fh))
     header = rows[0]
-    assert header[0] == "log_time_ns [ns]" and header[-1] == EXTRA_COLUMN
+    assert header[:2] == ["log_time_ns [ns]", "t_s [s]"] and header[-1] == EXTRA_COLUMN
     assert "a.b_m [m]" in header and "innovation[1]" in header
     by = [dict(zip(header, r, strict=True)) for r in rows[1:]]
     assert by[0]["innovation[0]"] == "0.5" and by[0][EXTRA_COLUMN] == ""
     assert by[1]["missed_slots"] == "3 4" and by[1]["a.b_m [m]"] == ""
     assert '"innovation":[1.0,2.0,3.0]' in by[2][EXTRA_COLUMN]  # nothing dropped
+    assert [r["t_s [s]"] for r in by] == ["0.0", "1e-08", "2e-08"]
+
+
+def test_csv_booleans_are_spelt_as_in_json(tmp_path: Path) -> None:
+    path = tmp_path / "b.csv"
+    f = _CsvTopic(path, "/estimate/state", {"at_rest": True, "fused": False, "n": 1})
+    f.write(5, 0.0, {"at_rest": True, "fused": False, "n": 1})
+    f.write(6, 0.01, {"at_rest": False, "fused": True, "n": 0})
+    f.close()
+    with path.open(newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    assert [(r["at_rest"], r["fused"], r["n"]) for r in rows] == [
+        ("true", "false", "1"),
+        ("false", "true", "0"),
+    ]
 
 
 def test_replay_refuses_to_overwrite(daemon_log: Path, tmp_path: Path) -> None:

@@ -1,13 +1,17 @@
 """``posd export``: CSV per topic, or TUM trajectory files.
 
-CSV (``<topic with / as _>.csv``): one row per message, ``log_time_ns`` first, then the
-message's fields flattened (nested objects as ``a.b``, numeric lists as ``a[0]``, ``a[1]``,
-..., an empty list in the first message as one space-separated column). The header names
-carry their units in brackets (``x_m [m]``, ``covariance_diagonal.gyro_bias_residual_rps
-[(rad/s)^2]``), taken from posd's naming convention (unit suffixes), the sensor message's
-own ``unit`` field and the Foxglove schemas (positions in m, quaternions unitless). The
-columns are those of the topic's first message; a later message with other fields keeps
-them, as JSON, in the last column ``unlisted_fields_json`` (nothing is dropped).
+CSV (``<topic with / as _>.csv``): one row per message, ``log_time_ns`` first, then
+``t_s``, seconds since the export's first message (the log's first tick for a posd log,
+which logs every topic of a tick at its time: one time column for PlotJuggler and
+spreadsheets), then the message's fields flattened (nested objects as ``a.b``, numeric
+lists as ``a[0]``, ``a[1]``, ..., an empty list in the first message as one
+space-separated column); booleans are ``true``/``false`` (JSON's spelling, not Python's).
+The header names carry their units in brackets (``x_m [m]``,
+``covariance_diagonal.gyro_bias_residual_rps [(rad/s)^2]``), taken from posd's naming
+convention (unit suffixes), the sensor message's own ``unit`` field and the Foxglove
+schemas (positions in m, quaternions unitless). The columns are those of the topic's
+first message; a later message with other fields keeps them, as JSON, in the last column
+``unlisted_fields_json`` (nothing is dropped).
 
 TUM (``<topic>.tum``): ``timestamp tx ty tz qx qy qz qw`` per line, timestamp in seconds
 (the message's wall-time stamp), for ``/estimate/pose``, each ``/baseline/*/pose`` and
@@ -47,6 +51,7 @@ _ROLE_UNITS = {
 }
 _DIMENSIONLESS_WORDS = ("scale", "orientation.", "rotation.", "nis", "test_ratio")
 EXTRA_COLUMN = "unlisted_fields_json"
+TIME_HEADER = ("log_time_ns [ns]", "t_s [s]")
 
 
 def is_pose_topic(topic: str) -> bool:
@@ -141,6 +146,8 @@ def _get(msg: Any, path: tuple[Any, ...]) -> Any:
             raise _MissingField from None
     if isinstance(cur, dict | list):
         raise _MissingField
+    if isinstance(cur, bool):
+        return "true" if cur else "false"
     return "" if cur is None else cur
 
 
@@ -150,7 +157,7 @@ class _CsvTopic:
         self.shape = flatten_shape(first)
         self.fh = _open_out(path, "utf-8")
         self.writer = csv.writer(self.fh)
-        header = ["log_time_ns [ns]"]
+        header = list(TIME_HEADER)
         for col, _path in self.shape:
             unit = column_unit(topic, col, first)
             header.append(f"{col} [{unit}]" if unit else col)
@@ -158,8 +165,8 @@ class _CsvTopic:
         self.writer.writerow(header)
         self.rows = 0
 
-    def write(self, log_time: int, msg: dict[str, Any]) -> None:
-        row: list[Any] = [log_time]
+    def write(self, log_time: int, t_s: float, msg: dict[str, Any]) -> None:
+        row: list[Any] = [log_time, t_s]
         for _c, p in self.shape:
             try:
                 row.append(_get(msg, p))
@@ -235,8 +242,11 @@ def export_log(
     if fmt == "tum":  # every selected pose topic gets its file, with its header line
         for topic in selected:
             files[topic] = _TumTopic(out / f"{file_stem(topic)}.tum", topic, log.path.name)
+    t0: int | None = None
     try:
         for topic, log_time, _pub, payload in log.messages(selected):
+            if t0 is None:
+                t0 = log_time
             try:
                 msg = decode(payload)
                 if not isinstance(msg, dict):
@@ -244,7 +254,7 @@ def export_log(
                 f = files.get(topic)
                 if f is None:
                     f = files[topic] = _CsvTopic(out / f"{file_stem(topic)}.csv", topic, msg)
-                f.write(log_time, msg)
+                f.write(log_time, (log_time - t0) / 1e9, msg)
             except (ValueError, KeyError, TypeError, AttributeError) as exc:
                 log.bad_message(topic, exc)
     finally:
@@ -254,7 +264,7 @@ def export_log(
     for topic in selected:  # a topic without messages still gets its (empty) file
         if topic not in files:
             path = out / f"{file_stem(topic)}.csv"
-            _write_text(path, "log_time_ns [ns]\n")
+            _write_text(path, ",".join(TIME_HEADER) + "\n")
             written.append((path, 0))
     return written
 
@@ -266,7 +276,7 @@ class _TumTopic:
         self.fh.write(f"# {topic} from {source}: timestamp tx ty tz qx qy qz qw\n")
         self.rows = 0
 
-    def write(self, _log_time: int, msg: dict[str, Any]) -> None:
+    def write(self, _log_time: int, _t_s: float, msg: dict[str, Any]) -> None:
         self.fh.write(_tum_line(msg))
         self.rows += 1
 
