@@ -251,7 +251,7 @@ class Pipeline:
         self._first_fused_tick: int | None = None
         self._pending_diagnostics: list[Record] = []
 
-    # -- topics ----------------------------------------------------------------------
+    # -- state -----------------------------------------------------------------------
 
     @property
     def first_fused_tick(self) -> int | None:
