@@ -23,9 +23,11 @@ through :meth:`Pipeline.process`, which builds every record the daemon writes.
 What is compared: the replayed ``/estimate/state`` of every tick with the recorded one
 of the same ``tick``. Bit-identical means the replayed message's bytes
 (:func:`daq.messages.encode`, the codec the daemon writes with) equal the recorded
-payload, or else both decode (``orjson``) to the same keys with the same values of the
-same types, every float with the same bits (:func:`same_values`: ``-0.0`` is not ``0.0``,
-``1`` is not ``1.0``); otherwise the position and heading deviation enter the max and RMS.
+payload; or, for a log another encoder wrote, that the recorded payload decoded
+(``orjson``) and encoded again gives those bytes, or else that both decode to the same
+keys with the same values of the same types, every float with the same bits
+(:func:`same_values`: ``-0.0`` is not ``0.0``, ``1`` is not ``1.0``). Otherwise the
+position and heading deviation enter the max and RMS.
 """
 
 from __future__ import annotations
@@ -448,14 +450,14 @@ class _StateComparison:
             return mine
         new = loads(mine)
         try:
-            old = loads(rec)
+            old = loads(rec)  # a log of another encoder: its values written anew, or else
+            if m.encode(old) == mine or same_values(old, new):  # each value compared
+                dev.bit_identical += 1
+                return mine
             err = math.hypot(new["x_m"] - old["x_m"], new["y_m"] - old["y_m"])
             head = abs(_wrap(new["theta_rad"] - old["theta_rad"]))
         except (ValueError, KeyError, TypeError) as exc:
             raise _bad_payload(self.log, STATE_TOPIC, exc) from None
-        if same_values(old, new):
-            dev.bit_identical += 1
-            return mine
         self.sum_sq_pos += err * err
         self.sum_sq_head += head * head
         if err > dev.max_position_m:
