@@ -12,8 +12,10 @@ expected (``hal.channels[1].bits = 99: Input should be less than or equal to 32`
 
 from __future__ import annotations
 
+import difflib
 import math
 import tomllib
+import typing
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Annotated, Any, Literal, TypeVar
@@ -436,15 +438,45 @@ def _format_loc(root: str, loc: tuple[int | str, ...]) -> str:
     return path
 
 
-def format_validation_error(exc: ValidationError, *, root: str = "hal", source: str = "") -> str:
-    """One line per error: ``<source>: <field path> = <value>: <what was expected>``."""
+def _sibling_fields(model: type[BaseModel], loc: tuple[Any, ...]) -> list[str]:
+    """The field names of the (sub)model holding ``loc``'s last part; [] where the path
+    leaves plain models (a union, a list of a union)."""
+    current: Any = model
+    for part in loc[:-1]:
+        if isinstance(part, int):
+            continue
+        field = getattr(current, "model_fields", {}).get(part)
+        if field is None:
+            return []
+        candidates = (field.annotation, *typing.get_args(field.annotation))
+        models = [a for a in candidates if isinstance(a, type) and issubclass(a, BaseModel)]
+        if len(models) != 1:
+            return []
+        current = models[0]
+    return list(getattr(current, "model_fields", {}))
+
+
+def format_validation_error(
+    exc: ValidationError,
+    *,
+    root: str = "hal",
+    source: str = "",
+    model: type[BaseModel] | None = None,
+) -> str:
+    """One line per error: ``<source>: <field path> = <value>: <what was expected>``; an
+    unknown field gets the nearest known one when ``model`` is given."""
     lines = []
     for err in exc.errors(include_url=False):
-        where = _format_loc(root, tuple(err["loc"]))
+        loc = tuple(err["loc"])
+        where = _format_loc(root, loc)
         value = err.get("input")
         shown = "" if isinstance(value, dict) else f" = {value!r}"
         prefix = f"{source}: " if source else ""
-        lines.append(f"{prefix}{where}{shown}: {err['msg']}")
+        msg = err["msg"]
+        if err["type"] == "extra_forbidden" and model is not None:
+            near = difflib.get_close_matches(str(loc[-1]), _sibling_fields(model, loc), n=1)
+            msg = f"unknown field; did you mean {near[0]}?" if near else "unknown field"
+        lines.append(f"{prefix}{where}{shown}: {msg}")
     return "\n".join(lines)
 
 
@@ -488,5 +520,5 @@ def validate_options(
     try:
         return model.model_validate(dict(options))
     except ValidationError as exc:
-        lines = format_validation_error(exc, root=root, source=source)
+        lines = format_validation_error(exc, root=root, source=source, model=model)
         raise error(f"invalid {what}:\n{lines}") from exc

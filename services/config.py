@@ -579,9 +579,37 @@ def _origin_of(path: str, env_paths: dict[str, str], source: str) -> str:
     return source
 
 
+def _nearest_field(loc: tuple[Any, ...], doc: Mapping[str, Any]) -> str | None:
+    """The known field nearest to the unknown one at ``loc`` among its siblings (dotted,
+    e.g. ``daq.duration_s`` for ``daq.duraton_s``), or None when none is close."""
+    import difflib
+
+    # pydantic's discriminated-union tag after a list index ("counter", "code") is no
+    # part of the name
+    path = [
+        p
+        for i, p in enumerate(loc[:-1])
+        if not (i and isinstance(loc[i - 1], int) and p in ("counter", "code"))
+    ]
+    parent = ENV_PREFIX + "__".join(str(part).upper() for part in path)
+    siblings = {
+        name[len(parent) + 2 :].lower(): name
+        for name in valid_env_names(doc)
+        if name.startswith(parent + "__") and "__" not in name[len(parent) + 2 :]
+    }
+    nearest = difflib.get_close_matches(str(loc[-1]).lower(), list(siblings), n=1, cutoff=0.6)
+    return _format_loc((*loc[:-1], nearest[0])) if nearest else None
+
+
 def format_errors(
-    exc: ValidationError, *, source: str, env_paths: dict[str, str] | None = None
+    exc: ValidationError,
+    *,
+    source: str,
+    env_paths: dict[str, str] | None = None,
+    doc: Mapping[str, Any] | None = None,
 ) -> str:
+    """One line per problem: where it came from, the field, its value, what is wrong (an
+    unknown field with the nearest known one when ``doc`` is given)."""
     lines = []
     for err in exc.errors(include_url=False):
         where = _format_loc(tuple(err["loc"])) or "(top level)"
@@ -591,6 +619,9 @@ def format_errors(
         msg = err["msg"]
         if err["type"] == "extra_forbidden":
             msg = "unknown field (not in the schema; check the spelling)"
+            nearest = _nearest_field(tuple(err["loc"]), doc) if doc is not None else None
+            if nearest is not None:
+                msg = f"unknown field; did you mean {nearest}?"
         lines.append(f"{origin}: {where}{shown}: {msg}")
     return "\n".join(lines)
 
@@ -630,7 +661,9 @@ def load_config(
     try:
         config = PosdConfig.model_validate(doc)
     except ValidationError as exc:
-        raise ConfigFileError(format_errors(exc, source=source, env_paths=env_paths)) from None
+        raise ConfigFileError(
+            format_errors(exc, source=source, env_paths=env_paths, doc=doc)
+        ) from None
     _validate_plugins(config, source)
     return config
 

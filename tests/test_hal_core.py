@@ -477,7 +477,7 @@ def test_config_errors_name_the_field_the_value_and_the_expectation() -> None:
     data["channels"][2]["role"] = "pitch"
     message = config_error(data)
     assert "hal.channels[0].bits = 99: Input should be less than or equal to 64" in message
-    assert "hal.channels[1].colour = 'red': Extra inputs are not permitted" in message
+    assert "hal.channels[1].colour = 'red': unknown field" in message
     assert "hal.channels[2].role = 'pitch': Input should be" in message
 
 
