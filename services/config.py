@@ -340,11 +340,13 @@ class McapConfig(BaseModel):
         description="start a new file past this size, MiB; 0.01 MiB..1 TiB",
     )
     rotate_minutes: float | None = Field(
-        default=60.0,
+        default=10.0,
         ge=0.01,
         le=525_600.0,
         allow_inf_nan=False,
-        description="start a new file after this long, minutes; 0.6 s..1 year",
+        description="start a new file after this long, minutes; 0.6 s..1 year. An open "
+        "file's summary (one chunk index per flush, ~1.5 KiB) stays in memory until it "
+        "closes: 10 minutes at 2 flushes/s hold 1.8 MiB, an hour 10.5 MiB",
     )
     flush_interval_s: float = Field(
         default=0.5,
