@@ -9,11 +9,13 @@ robot, each its own ``mcap.robot_id`` and simulator seed). Then, on the same log
 
 - ``loop``: :func:`services.fleet.scan.scan_log` for each log in turn in this process (the
   work a scan does per log, without Dask: inspect, and unless ``--no-replay`` the replay
-  with ``configs/virtual.toml`` into a temporary MCAP), its first call importing the audit
-  stack as a worker's does;
+  with ``configs/virtual.toml`` into a temporary MCAP), after importing the audit stack
+  (:func:`services.fleet.scan.import_audit`, what each worker does when the cluster
+  starts);
 - ``dask_1`` / ``dask_2``: :func:`services.fleet.scan.scan` on an embedded
   ``LocalCluster`` of 1 / 2 worker processes, wall time from the call to the merged table
-  (cluster start and stop included, reported apart as ``cluster_s``).
+  (cluster start, the workers' imports and stop included, reported apart as
+  ``cluster_s``).
 
 Printed and written: logs/s, x real time (the logs' seconds / wall seconds), the 2-worker
 scaling, and the per-log overhead of Dask (``(dask_1 - cluster_s - loop) / logs``, also
@@ -79,7 +81,14 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--no-replay", action="store_true", help="inspect only (no --config)")
     args = parser.parse_args(argv)
 
-    from services.fleet.scan import LogTask, group_runs, probe_file, scan, scan_log
+    from services.fleet.scan import (
+        LogTask,
+        group_runs,
+        import_audit,
+        probe_file,
+        scan,
+        scan_log,
+    )
 
     config = None if args.no_replay else str(ROOT / "configs" / "virtual.toml")
     with tempfile.TemporaryDirectory(prefix="bench-fleet-") as tmp:
@@ -88,6 +97,7 @@ def main(argv: list[str] | None = None) -> int:
         files = sorted(str(p) for p in logs_dir.rglob("*.mcap"))
         tasks: list[LogTask] = group_runs([probe_file(f) for f in files])
 
+        import_audit()  # as the cluster's workers do at its start (in cluster_s)
         started = time.perf_counter()
         rows = [scan_log(t, config) for t in tasks]
         loop_s = time.perf_counter() - started

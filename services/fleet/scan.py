@@ -530,6 +530,12 @@ class _Progress:
             sys.stderr.flush()
 
 
+def import_audit() -> None:
+    """Import what the tasks run (a worker's warm-up; bench.fleet's loop too)."""
+    import services.audit.inspect
+    import services.audit.replay  # noqa: F401
+
+
 class Cluster:
     """A Dask client: to ``scheduler``, or to an embedded ``LocalCluster``."""
 
@@ -546,6 +552,7 @@ class Cluster:
                 raise FleetClusterError(
                     f"--scheduler {scheduler}: cannot connect: {_one_line(exc)}"
                 ) from None
+            self._warm_up(f"the workers of {scheduler}")
             return
         n = workers or len(os.sched_getaffinity(0))
         # the worker processes start with SIGINT ignored: Ctrl-C reaches the whole process
@@ -567,6 +574,19 @@ class Cluster:
             if restore is not None:
                 signal.signal(signal.SIGINT, restore)
         self.client = Client(self.cluster)  # type: ignore[no-untyped-call]
+        self._warm_up("the embedded cluster's workers")
+
+    def _warm_up(self, whose: str) -> None:
+        """Every worker imports the audit stack now (as its first task would), so that a
+        worker without posd is one line here rather than a row of errors."""
+        try:
+            self.client.run(import_audit)
+        except Exception as exc:
+            self.close()
+            raise FleetClusterError(
+                f"{whose} cannot import posd's audit ({type(exc).__name__}: "
+                f"{_one_line(exc)}): install posd[fleet] on every worker"
+            ) from None
 
     @property
     def workers(self) -> int:
