@@ -1,3 +1,4 @@
+# PYTHON_ARGCOMPLETE_OK  (argcomplete: the posd command completes in bash and zsh)
 """The ``posd`` command line.
 
     posd run [--config FILE] [--duration SECONDS] [--out DIR] [--json PATH] [--offline]
@@ -152,6 +153,9 @@ from services.fleet.commands import register as _register_fleet  # noqa: E402
 _register_fleet(SUBCOMMANDS)  # fleet scan, fleet report (services/fleet/)
 
 
+_COMMAND_PARSERS: dict[str, argparse.ArgumentParser] = {}
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="posd",
@@ -164,12 +168,42 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     for add, _run in SUBCOMMANDS.values():
         add(sub)
+    _COMMAND_PARSERS.update(sub.choices)  # name -> its own parser (its usage, its errors)
     return parser
+
+
+def _suggest_command(argv: Sequence[str], parser: argparse.ArgumentParser) -> None:
+    """An unknown subcommand: the usage error names the nearest one (``posd rn``: did you
+    mean 'run'?) instead of listing every choice."""
+    import difflib
+
+    words = [a for a in argv if not a.startswith("-")]
+    if not words or words[0] in SUBCOMMANDS:
+        return
+    nearest = difflib.get_close_matches(words[0], list(SUBCOMMANDS), n=1, cutoff=0.5)
+    hint = f" (did you mean {nearest[0]!r}?)" if nearest else ""
+    parser.error(f"unknown command {words[0]!r}{hint}; commands: {', '.join(SUBCOMMANDS)}")
+
+
+def _parse(parser: argparse.ArgumentParser, argv: Sequence[str]) -> argparse.Namespace:
+    """Parse ``argv``; a flag the subcommand does not know is reported with the
+    subcommand's own usage (``posd run --duraton 5``), not the top-level one."""
+    _suggest_command(argv, parser)
+    args, unknown = parser.parse_known_args(argv)
+    if unknown:
+        _COMMAND_PARSERS[args.command].error(f"unrecognized arguments: {' '.join(unknown)}")
+    return args
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
-    args = parser.parse_args(argv)
+    try:
+        import argcomplete
+    except ImportError:  # completion is optional; the command line works without it
+        pass
+    else:
+        argcomplete.autocomplete(parser)
+    args = _parse(parser, sys.argv[1:] if argv is None else argv)
     logging.basicConfig(
         level=logging.INFO if getattr(args, "verbose", False) else logging.WARNING,
         format="posd: %(levelname)s: %(message)s",
