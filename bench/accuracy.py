@@ -294,7 +294,9 @@ def format_report(report: dict[str, Any]) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
-        prog="python -m bench.accuracy", description=__doc__.split("\n")[0]
+        prog="python -m bench.accuracy",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     parser.add_argument("--runs", type=int, default=20, help="Monte-Carlo runs per scenario")
     parser.add_argument("--json", type=Path, help="write the report as JSON here")

@@ -100,7 +100,9 @@ def evaluate(runs: int, params: SimulatorParams | None = None) -> dict[str, dict
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
-        prog="python -m bench.calibrate_sim", description=__doc__.splitlines()[0]
+        prog="python -m bench.calibrate_sim",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     parser.add_argument(
         "--runs", type=int, default=20, help="Monte-Carlo runs per scenario (seeds 0..N-1)"

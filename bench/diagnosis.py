@@ -667,7 +667,11 @@ def run(
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser = argparse.ArgumentParser(
+        prog="python -m bench.diagnosis",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     parser.add_argument("--json", required=True, help="write the report here")
     parser.add_argument("--runs", type=int, default=10, help="runs per event class (10)")
     parser.add_argument("--seed", type=int, default=0, help="first seed (0)")

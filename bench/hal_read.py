@@ -218,7 +218,11 @@ def summarise(name: str, readings: list[Reading]) -> dict[str, Any]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m bench.hal_read", description=__doc__)
+    parser = argparse.ArgumentParser(
+        prog="python -m bench.hal_read",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     parser.add_argument("--json", type=Path, required=True, help="write the figures here")
     parser.add_argument("--samples", type=int, default=1000, help="100 Hz reads per backend")
     parser.add_argument(

@@ -312,7 +312,11 @@ def measure_classes(seconds: float = 5.0, repeats: int = 7) -> dict[str, dict[st
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m bench.pipeline_cost", description=__doc__)
+    parser = argparse.ArgumentParser(
+        prog="python -m bench.pipeline_cost",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     parser.add_argument("--json", type=Path, help="write the figures as JSON here")
     parser.add_argument("--seconds", type=float, default=60.0, help="virtual robot run, s")
     parser.add_argument("--repeats", type=int, default=3)

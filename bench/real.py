@@ -892,7 +892,9 @@ def finite_or_null(value: Any) -> Any:
 
 def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
-        prog="python -m bench.real", description=(__doc__ or "").split("\n")[0]
+        prog="python -m bench.real",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     parser.add_argument(
         "--drive",

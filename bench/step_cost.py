@@ -91,7 +91,11 @@ def measure(repeats: int = 5, scenario: str = "paper_phi10_v1.0") -> dict[str, A
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m bench.step_cost")
+    parser = argparse.ArgumentParser(
+        prog="python -m bench.step_cost",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     parser.add_argument("--json", type=Path, help="write the figures as JSON here")
     parser.add_argument("--repeats", type=int, default=5)
     args = parser.parse_args(argv)
