@@ -175,9 +175,8 @@ def _bad_payload(log: McapLog, topic: str, exc: BaseException) -> AuditError:
         why = f"not JSON ({exc})"
     else:
         why = f"{type(exc).__name__}: {exc}"
-    at = getattr(log, "at", None)
-    where = f"byte {at}: " if at is not None else ""
-    return AuditError(f"{log.path}: {where}a message on {topic} is not one posd writes: {why}")
+    where = f"{log.path}: byte {log.at}: a message on {topic}"
+    return AuditError(f"{where} is not one posd writes: {why}")
 
 
 # -- the raw topics: the one reader -------------------------------------------------------
