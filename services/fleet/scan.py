@@ -287,6 +287,16 @@ def _one_line(exc: BaseException) -> str:
     return what or type(exc).__name__
 
 
+def _worker_name() -> str:
+    """The Dask worker running this task (its address), else the host."""
+    try:
+        from distributed import get_worker
+
+        return str(get_worker().address)
+    except (ImportError, ValueError):
+        return socket.gethostname()
+
+
 def scan_log(task: LogTask, config: str | None = None) -> dict[str, Any]:
     """One row for ``task`` (a Dask task). A log that cannot be read or audited is a row
     with ``error`` (``error_kind = "log"``), a replay that fails one with ``replay_error``;
@@ -302,7 +312,7 @@ def scan_log(task: LogTask, config: str | None = None) -> dict[str, Any]:
         "robot_id": task.robot_id or None,
         "host": task.host or None,
         "replay_of": task.replay_of or None,
-        "worker": socket.gethostname(),
+        "worker": _worker_name(),
         "ok": False,
     }
     reports = []

@@ -77,7 +77,7 @@ def base_columns() -> dict[str, Any]:
         "error": pa.string(),
         "error_kind": pa.string(),  # log | scan
         "scan_seconds": pa.float64(),
-        "worker": pa.string(),
+        "worker": pa.string(),  # the Dask worker's address
         "scanned_utc": utc,
     }
 
