@@ -474,3 +474,17 @@ def test_a_drive_with_bus_wheel_speeds_replays_bit_identically(tmp_path: Path) -
     _summary, path = real_daemon.run_daemon(tmp_path, config=config, duration_s=10.0, environ=env)
     res = replay_log(path)
     assert res.identical and res.ticks >= 995, res.text()
+
+
+def test_a_config_recorded_before_the_track_tolerance_moved_still_replays() -> None:
+    from services.audit.replay import _upgraded
+
+    old = {"fusion": {"track_sigma_fraction": 0.01, "gate_probability": 0.999}}
+    assert _upgraded(old, Path("x.mcap")) == {"fusion": {"gate_probability": 0.999}}
+    with_vehicle = {"fusion": {"track_sigma_fraction": 0.02}, "vehicle": {"track_m": 1.5}}
+    assert _upgraded(with_vehicle, Path("x.mcap")) == {
+        "fusion": {},
+        "vehicle": {"track_m": 1.5, "track_sigma_fraction": 0.02},
+    }
+    with pytest.raises(AuditError, match=r"x\.mcap: .*fusion\.track_sigma_fraction = 0\.05"):
+        _upgraded({"fusion": {"track_sigma_fraction": 0.05}}, Path("x.mcap"))

@@ -85,13 +85,34 @@ def recorded_config(log: McapLog) -> Any:
     if not text:
         raise AuditError(f"{log.path}: the posd metadata record has no config_json")
     try:
-        return PosdConfig.model_validate(loads(text))
+        return PosdConfig.model_validate(_upgraded(loads(text), log.path))
     except ValueError as exc:
         if isinstance(exc, ValidationError):
             detail = format_errors(exc, source="recorded config").splitlines()[0]
         else:
             detail = str(exc)
         raise AuditError(f"{log.path}: the recorded config does not validate: {detail}") from None
+
+
+def _upgraded(doc: Any, path: Path) -> Any:
+    """A config recorded by an older posd, in today's shape. The track's tolerance moved
+    from ``[fusion] track_sigma_fraction`` to ``[vehicle]`` (it is geometry); a log
+    recorded before keeps its value there, or, without a ``[vehicle]`` table (the virtual
+    robot's nominal geometry), must have the nominal geometry's 0.01, the only value posd
+    ever shipped."""
+    fusion = doc.get("fusion") if isinstance(doc, dict) else None
+    if not isinstance(fusion, dict) or "track_sigma_fraction" not in fusion:
+        return doc
+    value = fusion.pop("track_sigma_fraction")
+    vehicle = doc.get("vehicle")
+    if isinstance(vehicle, dict):
+        vehicle.setdefault("track_sigma_fraction", value)
+    elif value != 0.01:
+        raise AuditError(
+            f"{path}: the recorded config has fusion.track_sigma_fraction = {value!r} and no "
+            "[vehicle] table to carry it (today a [vehicle] setting): replay it with --config"
+        )
+    return doc
 
 
 def load_replay_config(path: str) -> Any:
