@@ -210,6 +210,9 @@ class McapLogWriter:
     encoder_for_topic: resolves a topic first seen in :meth:`write` to its encoder
         (None: such a topic raises :class:`UnknownTopicError`).
     retry_interval_s: after an I/O error, how long to wait before opening a new file.
+    on_encoded: called (on the writing thread) with each batch's records as written,
+        ``(topic, log_time_ns, encoded data, publish_time_ns)``: the one encoding shared
+        with another sink (the daemon's live view); it must not block.
     """
 
     def __init__(
@@ -229,8 +232,10 @@ class McapLogWriter:
         library: str = "posd",
         encoder_for_topic: Callable[[str], Encoder | None] | None = None,
         retry_interval_s: float = 1.0,
+        on_encoded: Callable[[list[tuple[str, int, bytes, int]]], None] | None = None,
     ) -> None:
         self.out_dir = Path(out_dir)
+        self.on_encoded = on_encoded
         self.prefix = prefix
         self.rotate_bytes = rotate_bytes
         self.rotate_seconds = rotate_seconds
@@ -286,6 +291,10 @@ class McapLogWriter:
         self._channels[topic] = channel
         if self._file is not None:
             self._register(self._file, channel)
+
+    def channel_encoders(self) -> list[tuple[str, Encoder]]:
+        """(topic, encoder) of every declared channel (to advertise them elsewhere)."""
+        return [(c.topic, c.encoder) for c in self._channels.values()]
 
     # -- files -------------------------------------------------------------------------
 
@@ -407,6 +416,8 @@ class McapLogWriter:
         stats.messages_written += len(done)
         if self._file is opened:
             self._keep_unverified(done, size)
+        if self.on_encoded is not None and done:
+            self.on_encoded(done)
         return len(done)
 
     def _resolve(self, topic: str) -> _Channel:

@@ -34,7 +34,14 @@ from importlib import resources
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    ValidationError,
+    field_validator,
+    model_validator,
+)
 
 from fusion.types import VehicleGeometry
 from hal.config import HalConfig
@@ -50,6 +57,7 @@ SECTIONS = (
     "fusion",
     "daq",
     "mcap",
+    "live",
     "emulator",
     "truth",
 )
@@ -362,6 +370,49 @@ class McapConfig(BaseModel):
     fsync: bool = Field(default=False, description="fsync after every flush")
 
 
+class LiveConfig(BaseModel):
+    """``[live]``: the Foxglove WebSocket server of the live view (services/live.py)."""
+
+    model_config = _STRICT
+
+    enabled: bool = Field(default=True, description="serve the live view while running")
+    host: str = Field(
+        default="127.0.0.1",
+        description="address to listen on: an IP address or 'localhost'; the default, "
+        "loopback, keeps the view on the robot PC (any other address only when set here)",
+    )
+    port: int = Field(
+        default=8765,
+        ge=0,
+        le=65535,
+        description="TCP port, 0..65535 (8765: Foxglove's default; 0: any free port); a "
+        "port in use is a warning and the run goes on without the live view",
+    )
+    backlog_messages: int = Field(
+        default=1024,
+        ge=16,
+        le=1_000_000,
+        description="messages queued per client before its oldest are dropped (a slow "
+        "client loses messages, never ticks); 16..10^6 (10^6 messages of ~1 kB are a GB "
+        "per client)",
+    )
+
+    @field_validator("host")
+    @classmethod
+    def _ip_or_localhost(cls, value: str) -> str:
+        import ipaddress
+
+        if value == "localhost":
+            return value
+        try:
+            ipaddress.ip_address(value)
+        except ValueError:
+            raise ValueError(
+                "expected an IP address (e.g. 127.0.0.1, ::1, 0.0.0.0) or 'localhost'"
+            ) from None
+        return value
+
+
 class PosdConfig(BaseModel):
     """The whole file."""
 
@@ -377,6 +428,7 @@ class PosdConfig(BaseModel):
     )
     daq: DaqConfig = DaqConfig()
     mcap: McapConfig = McapConfig()
+    live: LiveConfig = LiveConfig()
     emulator: EmulatorConfig | None = Field(
         default=None, description="a simulated device the daemon starts (development, CI)"
     )

@@ -9,7 +9,9 @@ Threads:
   draining, device reopen); a read slower than ``daq.hal_timeout_ms`` is a fault and the
   slots it blocks are recorded, never waited for;
 - ``posd-mcap``: :class:`daq.mcap_writer.BackgroundLogWriter` (encoding, compression,
-  flushes, rotation) behind a bounded queue that never blocks the loop.
+  flushes, rotation) behind a bounded queue that never blocks the loop; it hands each
+  encoded batch to the live view (:mod:`services.live`, ``[live]``), whose Foxglove
+  WebSocket server runs on the SDK's own threads.
 """
 
 from __future__ import annotations
@@ -60,6 +62,7 @@ from services.config import (
     to_toml,
 )
 from services.emulators import Companion
+from services.live import LiveServer
 from services.sd_notify import Notifier
 from services.truth import TruthFileError, TruthTrack, load_truth
 
@@ -129,6 +132,13 @@ class RunSummary:
     write_errors: int = 0
     files_lost: int = 0
     """MCAP files removed or replaced while open (a new file took over)"""
+    live_url: str = ""
+    """the live view's address ("" when off or it could not listen)"""
+    live_clients: int = 0
+    """clients that connected to the live view"""
+    live_lag_reports: int = 0
+    """times the live view found a client's outbox full (that client lost its oldest
+    messages; the SDK reports it at most every 30 s and does not count the messages)"""
     cpu_seconds: float = 0.0
     writer_cpu_us_per_tick: float = 0.0
     stopped_by: str = ""
@@ -185,6 +195,11 @@ class RunSummary:
             + (f", {self.files_lost} removed while open" if self.files_lost else "")
         )
         lines.extend(f"                 {p}" for p in self.files)
+        if self.live_url:
+            lines.append(
+                f"  live view      {self.live_url}: {self.live_clients} client(s), "
+                f"{self.live_lag_reports} lagging-client report(s)"
+            )
         lines.append(
             f"  CPU            {self.cpu_seconds:.2f} s "
             f"({100 * self.cpu_seconds / max(self.seconds, 1e-9):.1f} % of one core; MCAP "
@@ -234,6 +249,7 @@ class Daemon:
         self.pipeline: Pipeline | None = None
         self.ticker: RealtimeTicker | ReplayTicker | None = None
         self.sink: BackgroundLogWriter | None = None
+        self.live: LiveServer | None = None
         self._companion: Companion | None = None
         self._bus_stats: dict[str, int] = {}
         self.truth_track: TruthTrack | None = None
@@ -364,6 +380,7 @@ class Daemon:
             static += [f"/baseline/{name}/pose" for name in make_baselines(geometry)]
         for topic in static:
             writer.add_channel(topic, encoder_for_topic(topic))  # type: ignore[arg-type]
+        self._start_live(writer)
         self.sink = BackgroundLogWriter(
             writer, max_batches=cfg.daq.queue_batches, on_error=self._writer_error
         )
@@ -396,6 +413,39 @@ class Daemon:
             await self._shutdown()
         self._fill_summary(time.monotonic() - started, time.process_time() - cpu0)
         return self.summary
+
+    def _start_live(self, writer: McapLogWriter) -> None:
+        """Start the live view (``[live]``) on the writer's channels and give it every
+        batch the writer encodes; a port in use (or any other failure to listen) is a
+        warning and the run goes on without it."""
+        cfg = self.config.live
+        if not cfg.enabled:
+            return
+        live = LiveServer(cfg.host, cfg.port, backlog_messages=cfg.backlog_messages)
+        try:
+            live.start(writer.channel_encoders())
+        except (RuntimeError, OSError) as exc:
+            live.stop()
+            self._report(
+                m.LOG_WARNING,
+                f"live view: cannot listen on {cfg.host}:{cfg.port} ({exc}); running "
+                "without it (set [live] port, or enabled = false)",
+                "posd.live",
+            )
+            return
+        self.live = live
+        writer.on_encoded = live.publish
+        self._startup_diag(f"live view: Foxglove WebSocket server on {live.url}")
+
+    def _live_reports(self) -> None:
+        """The live view's news (clients, lagging clients) into /diagnostics."""
+        if self.live is None:
+            return
+        for level, text in self.live.take_reports():
+            if level >= logging.WARNING:
+                self._report(m.LOG_WARNING, text, "posd.live")
+            else:
+                self._startup_diag(text)
 
     def _check_out_dir(self) -> None:
         """A log directory that cannot be made or written is a user mistake: refuse it
@@ -826,6 +876,7 @@ class Daemon:
             if now - last_bus_check >= 1_000_000_000:
                 last_bus_check = now
                 self._check_bus_faults()
+                self._live_reports()
                 dropped = sink.queue_stats.messages_dropped
                 if dropped > last_dropped:
                     self._report(
@@ -904,6 +955,8 @@ class Daemon:
             self.sink.submit(records)
         if self.sink is not None:
             await loop.run_in_executor(None, self.sink.stop)
+        if self.live is not None and not self.live.stop():  # after its publisher, the writer
+            log.warning("live view: a client that stopped reading held up the close for 1 s")
         self.notifier.close()
 
     def _fill_summary(self, seconds: float, cpu: float) -> None:
@@ -958,6 +1011,10 @@ class Daemon:
             s.messages_dropped = self.sink.queue_stats.messages_dropped + w.stats.messages_lost
             s.write_errors = w.stats.write_errors
             qs = self.sink.queue_stats
+            if self.live is not None:
+                s.live_url = self.live.url
+                s.live_clients = self.live.stats.clients_seen
+                s.live_lag_reports = self.live.stats.lag_reports
             if qs.batches_written:
                 s.writer_cpu_us_per_tick = qs.write_ns / qs.batches_written / 1e3
 

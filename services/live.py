@@ -1,0 +1,250 @@
+"""The live view: a Foxglove WebSocket server (``foxglove-sdk``) in the daemon.
+
+It serves the topics of the MCAP file with the same schemas (each channel's
+``schema_name``, ``schema_encoding`` and ``schema_data`` are the MCAP channel's) and the
+same bytes: the MCAP writer thread encodes each record once and hands the encoded batch
+to :meth:`LiveServer.publish` (``McapLogWriter.on_encoded``), which passes the bytes to
+the SDK. Nothing runs on the sampling path.
+
+Publishing never blocks: the SDK queues each client's messages in its own bounded outbox
+(``live.backlog_messages``) and, when a client stops reading, drops that client's oldest
+messages (other clients and the daemon go on). The SDK does not count the messages it
+drops; it logs "outbox for client ... full" (at most every 30 s). :class:`LiveServer`
+counts those reports (``stats.lag_reports``, each one at least one message lost) and
+turns them, and client connections, into ``/diagnostics`` lines (:meth:`take_reports`).
+Only channels with a subscriber are logged to, so with no client the live view costs one
+dictionary look-up per message.
+"""
+
+from __future__ import annotations
+
+import collections
+import logging
+import threading
+from collections.abc import Iterable
+from dataclasses import dataclass
+from typing import Any
+
+import foxglove
+from foxglove.websocket import Capability, ServerListener
+
+from daq.mcap_writer import Encoder
+
+log = logging.getLogger("posd.live")
+
+_SDK_LOGGER = "foxglove"
+_LAG_TEXT = "outbox for client"
+
+
+@dataclass
+class LiveStats:
+    messages_published: int = 0
+    """messages handed to the SDK for at least one subscribed client"""
+    lag_reports: int = 0
+    """the SDK's "outbox full" reports: a client fell behind and lost its oldest messages"""
+    clients_seen: int = 0
+    subscriptions: int = 0
+    """subscriptions open now (over all clients)"""
+
+
+class _SdkLogTap(logging.Handler):
+    """Receives the SDK's log records (forwarded by ``foxglove.set_log_level``): counts
+    the outbox-full reports and keeps the lines worth a ``/diagnostics`` entry."""
+
+    def __init__(self, server: LiveServer) -> None:
+        super().__init__(logging.INFO)
+        self._server = server
+
+    def emit(self, record: logging.LogRecord) -> None:
+        try:
+            text = record.getMessage()
+        except (TypeError, ValueError):  # pragma: no cover - a malformed SDK record
+            return
+        self._server._sdk_log(record.levelno, text)
+
+
+class LiveServer:
+    """The daemon's Foxglove WebSocket server.
+
+    host, port: where to listen (port 0: any free port; :attr:`port` is the bound one).
+    backlog_messages: the SDK's outbox per client (its ``message_backlog_size``).
+    name: the server name clients show.
+    """
+
+    def __init__(
+        self, host: str, port: int, *, backlog_messages: int = 1024, name: str = "posd"
+    ) -> None:
+        self.host = host
+        self.requested_port = port
+        self.backlog_messages = backlog_messages
+        self.name = name
+        self.stats = LiveStats()
+        self._foxglove: Any = None
+        self._context: Any = None
+        self._server: Any = None
+        self._channels: dict[str, Any] = {}
+        """topic -> SDK channel"""
+        self._subscribed: dict[int, int] = {}
+        """SDK channel id -> number of clients subscribed to it"""
+        self._live: dict[str, Any] = {}
+        """topic -> SDK channel, only channels with a subscriber (read by the writer
+        thread without a lock: replaced, never mutated)"""
+        self._lock = threading.Lock()
+        self._reports: collections.deque[tuple[int, str]] = collections.deque(maxlen=100)
+        self._tap: _SdkLogTap | None = None
+        self._port = 0
+
+    @property
+    def port(self) -> int:
+        """the port listened on (0 before :meth:`start`)"""
+        return self._port
+
+    @property
+    def url(self) -> str:
+        host = f"[{self.host}]" if ":" in self.host else self.host
+        return f"ws://{host}:{self.port}"
+
+    def start(self, topics: Iterable[tuple[str, Encoder]] = ()) -> None:
+        """Listen and advertise ``topics``; raises OSError-like ``RuntimeError`` from the
+        SDK (e.g. the port is in use), which the caller reports."""
+        self._foxglove = foxglove
+        sdk_log = logging.getLogger(_SDK_LOGGER)
+        self._tap = _SdkLogTap(self)
+        sdk_log.addHandler(self._tap)
+        sdk_log.propagate = False  # its connection chatter goes to /diagnostics, not stderr
+        sdk_log.setLevel(logging.INFO)
+        foxglove.set_log_level(logging.INFO)  # forward the SDK's logs (first call only)
+        self._context = foxglove.Context()
+        for topic, encoder in topics:
+            self.add_channel(topic, encoder)
+        self._server = foxglove.start_server(
+            name=self.name,
+            host=self.host,
+            port=self.requested_port,
+            context=self._context,
+            server_listener=_Listener(self),
+            capabilities=[Capability.Time],
+            message_backlog_size=self.backlog_messages,
+        )
+        self._port = int(self._server.port)
+
+    def add_channel(self, topic: str, encoder: Encoder) -> None:
+        """Advertise a topic (idempotent) with the MCAP channel's schema."""
+        if topic in self._channels or self._foxglove is None:
+            return
+        fg = self._foxglove
+        schema = fg.Schema(
+            name=encoder.schema_name,
+            encoding=encoder.schema_encoding,
+            data=encoder.schema_data,
+        )
+        self._channels[topic] = fg.Channel(
+            topic,
+            schema=schema,
+            message_encoding=encoder.message_encoding,
+            context=self._context,
+        )
+
+    def publish(self, records: list[tuple[str, int, bytes, int]]) -> None:
+        """Hand encoded records ``(topic, log_time_ns, data, publish_time_ns)`` to the
+        clients subscribed to their topics (the MCAP writer thread calls this with each
+        batch it wrote). Never blocks."""
+        channels = self._channels
+        n = 0
+        last = 0
+        for topic, log_time_ns, data, _publish in records:
+            if topic not in channels:
+                self._advertise(topic)
+            channel = self._live.get(topic)
+            if channel is not None:
+                channel.log(data, log_time=log_time_ns)
+                n += 1
+                last = log_time_ns
+        server = self._server
+        if n and server is not None:
+            self.stats.messages_published += n
+            server.broadcast_time(last)
+
+    def _advertise(self, topic: str) -> None:
+        """A topic first seen at run time (e.g. ``/fusion/status/<source>``)."""
+        from daq.pipeline import encoder_for_topic
+
+        encoder = encoder_for_topic(topic)
+        with self._lock:
+            if encoder is None:
+                self._channels[topic] = None  # not a posd topic: never served
+            else:
+                self.add_channel(topic, encoder)
+
+    def take_reports(self) -> list[tuple[int, str]]:
+        """(logging level, text) of what happened since the last call: client
+        connections, subscriptions, lagging clients."""
+        out = []
+        while self._reports:
+            out.append(self._reports.popleft())
+        return out
+
+    def stop(self, timeout_s: float = 1.0) -> bool:
+        """Stop listening and close the clients. True if the SDK was done within
+        ``timeout_s``: closing waits for each client's outbox, and a client that stopped
+        reading never takes it, so the wait is bounded (the SDK's threads are left to the
+        process exit)."""
+        self._live = {}
+        server, self._server = self._server, None
+        done = True
+        if server is not None:
+            stopper = threading.Thread(target=server.stop, name="posd-live-stop", daemon=True)
+            stopper.start()
+            stopper.join(timeout_s)
+            done = not stopper.is_alive()
+        if self._tap is not None:
+            logging.getLogger(_SDK_LOGGER).removeHandler(self._tap)
+            self._tap = None
+        return done
+
+    # -- SDK callbacks (its threads) --------------------------------------------------------
+
+    def _subscription(self, client_id: int, channel_id: int, topic: str, delta: int) -> None:
+        with self._lock:
+            count = self._subscribed.get(channel_id, 0) + delta
+            if count > 0:
+                self._subscribed[channel_id] = count
+            else:
+                self._subscribed.pop(channel_id, None)
+            self.stats.subscriptions = max(0, self.stats.subscriptions + delta)
+            self._live = {
+                t: ch
+                for t, ch in self._channels.items()
+                if ch is not None and ch.id() in self._subscribed
+            }
+
+    def _sdk_log(self, level: int, text: str) -> None:
+        if _LAG_TEXT in text:
+            self.stats.lag_reports += 1
+            self._reports.append(
+                (
+                    logging.WARNING,
+                    f"live view: {text}: that client is not reading fast enough and loses "
+                    "its oldest messages (sampling and the MCAP file are unaffected)",
+                )
+            )
+        elif text.startswith("Registered client"):
+            self.stats.clients_seen += 1
+            self._reports.append((logging.INFO, f"live view: {text.lower()}"))
+        elif text.startswith(("Unregistered client", "Disconnecting client", "Dropping client")):
+            self._reports.append((logging.INFO, f"live view: {text.lower()}"))
+        elif level >= logging.WARNING:
+            self._reports.append((level, f"live view (foxglove-sdk): {text}"))
+
+
+class _Listener(ServerListener):
+    """The SDK's ServerListener: keeps :class:`LiveServer`'s set of subscribed channels."""
+
+    def __init__(self, server: LiveServer) -> None:
+        self._server = server
+
+    def on_subscribe(self, client: Any, channel: Any) -> None:
+        self._server._subscription(client.id, channel.id, channel.topic, +1)
+
+    def on_unsubscribe(self, client: Any, channel: Any) -> None:
+        self._server._subscription(client.id, channel.id, channel.topic, -1)

@@ -1,0 +1,279 @@
+"""The live view (services/live.py): a Foxglove WebSocket server in ``posd run``.
+
+A real ``websockets`` client speaks the Foxglove protocol to a running daemon (a
+subprocess on a free port): it is advertised the MCAP file's channels with the same
+schemas, receives ``/estimate/pose`` soon after subscribing, with the very bytes the MCAP
+file holds; a client that subscribes to everything and stops reading changes nothing in
+the run (every tick, the same estimates as a run without a client) and is reported as
+lagging.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+import socket
+import struct
+import subprocess
+import time
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from daq import messages as m
+from services.config import LiveConfig
+from tests.daemon_helpers import POSD, ROOT, only_mcap, posd_env
+from tests.mcap_helpers import read_tolerant
+
+websockets = pytest.importorskip("websockets")
+
+SUBPROTOCOL = "foxglove.sdk.v1"  # the SDK's; Lichtblick asks for it (its PR #819)
+MESSAGE_DATA = 0x01  # the protocol's binary opcode of a data message
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def _config(tmp_path: Path, port: int) -> Path:
+    path = tmp_path / "live.toml"
+    text = (ROOT / "configs" / "virtual.toml").read_text()
+    path.write_text(f"{text}\n[live]\nport = {port}\n")
+    return path
+
+
+def _start(tmp_path: Path, name: str, *args: str, port: int | None) -> subprocess.Popen[str]:
+    out = tmp_path / name
+    config = _config(tmp_path, port) if port is not None else ROOT / "configs" / "virtual.toml"
+    cmd = [*POSD, "run", "--config", str(config), "--out", str(out), "--json"]
+    cmd += [str(tmp_path / f"{name}.json"), *args]
+    env = posd_env()
+    if port is None:
+        env["POSD_LIVE__ENABLED"] = "false"
+    with (tmp_path / f"{name}.stderr").open("w") as stderr:
+        return subprocess.Popen(
+            cmd, cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=stderr, text=True
+        )
+
+
+def _summary(tmp_path: Path, name: str) -> dict[str, Any]:
+    data: dict[str, Any] = json.loads((tmp_path / f"{name}.json").read_text())
+    return data
+
+
+async def _connect(port: int, rcvbuf: int | None = None) -> Any:
+    """A client connection once the daemon listens (it starts within a few seconds)."""
+    deadline = time.monotonic() + 20.0
+    while True:
+        sock = socket.socket()
+        if rcvbuf is not None:  # a small window: the stall shows at the server at once
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, rcvbuf)
+        try:
+            sock.connect(("127.0.0.1", port))
+            return await websockets.connect(
+                f"ws://127.0.0.1:{port}", sock=sock, subprotocols=[SUBPROTOCOL]
+            )
+        except OSError:
+            sock.close()
+            if time.monotonic() > deadline:
+                raise
+            await asyncio.sleep(0.05)
+
+
+async def _advertised(ws: Any, want: set[str]) -> dict[str, dict[str, Any]]:
+    """serverInfo, then advertise messages until ``want`` are all advertised."""
+    info = json.loads(await asyncio.wait_for(ws.recv(), 10))
+    assert info["op"] == "serverInfo"
+    channels: dict[str, dict[str, Any]] = {}
+    while not want <= set(channels):
+        msg = json.loads(await asyncio.wait_for(ws.recv(), 10))
+        if msg["op"] == "advertise":
+            channels.update({c["topic"]: c for c in msg["channels"]})
+    return channels
+
+
+def _data(frame: bytes) -> tuple[int, int, bytes]:
+    """(subscription id, log time ns, payload) of a binary message-data frame."""
+    assert frame[0] == MESSAGE_DATA
+    sub_id, log_time = struct.unpack_from("<IQ", frame, 1)
+    return sub_id, log_time, frame[13:]
+
+
+STATIC_TOPICS = {
+    "/estimate/pose",
+    "/tf",
+    "/estimate/state",
+    "/truth/pose",
+    "/diagnostics",
+    "/daq/timing",
+    "/baseline/odometry/pose",
+    "/baseline/gyrodometry/pose",
+    "/sensor/yaw_rate",
+    "/sensor/left_wheel",
+}
+
+
+def test_subscriber_gets_the_mcap_channels_and_bytes(tmp_path: Path) -> None:
+    port = _free_port()
+    proc = _start(tmp_path, "run", "--duration", "6", port=port)
+    received: list[tuple[int, bytes]] = []
+
+    async def client() -> tuple[dict[str, dict[str, Any]], float]:
+        ws = await _connect(port)
+        assert ws.subprotocol == SUBPROTOCOL
+        try:
+            channels = await _advertised(ws, STATIC_TOPICS)
+            pose = channels["/estimate/pose"]
+            await ws.send(
+                json.dumps(
+                    {"op": "subscribe", "subscriptions": [{"id": 5, "channelId": pose["id"]}]}
+                )
+            )
+            subscribed = time.monotonic()
+            latency = None
+            while len(received) < 100:
+                frame = await asyncio.wait_for(ws.recv(), 5)
+                if isinstance(frame, str):
+                    msg = json.loads(frame)
+                    if msg["op"] == "advertise":  # a topic that appeared (/fusion/status/*)
+                        channels.update({c["topic"]: c for c in msg["channels"]})
+                    continue
+                if frame[0] != MESSAGE_DATA:
+                    continue  # the server's time (0x02)
+                sub_id, log_time, payload = _data(frame)
+                assert sub_id == 5
+                if latency is None:
+                    latency = time.monotonic() - subscribed
+                received.append((log_time, payload))
+            assert latency is not None
+            with contextlib.suppress(websockets.ConnectionClosed):
+                while True:  # to the end of the run: the topics that appear later
+                    frame = await asyncio.wait_for(ws.recv(), 20)
+                    if isinstance(frame, str) and json.loads(frame)["op"] == "advertise":
+                        channels.update({c["topic"]: c for c in json.loads(frame)["channels"]})
+            return channels, latency
+        finally:
+            await ws.close()
+
+    try:
+        channels, latency = asyncio.run(client())
+    finally:
+        assert proc.wait(60) == 0, (tmp_path / "run.stderr").read_text()
+    assert latency < 0.5, latency  # at 100 Hz: the next tick's pose, not a buffer's worth
+
+    pose = json.loads(received[-1][1])
+    assert pose["frame_id"] == "odom"
+    assert set(pose["pose"]) == {"position", "orientation"}
+    stamps = [t for t, _ in received]
+    assert stamps == sorted(stamps) and len(set(stamps)) == len(stamps)
+
+    back = read_tolerant(only_mcap(tmp_path / "run"))
+    # every MCAP channel is served, with the MCAP channel's schema
+    assert back.topics() <= set(channels)
+    assert any(t.startswith("/fusion/status/") for t in channels)
+    for topic in back.topics():
+        schema = back.schema_of(topic)
+        served = channels[topic]
+        assert served["encoding"] == next(
+            c.message_encoding for c in back.channels.values() if c.topic == topic
+        )
+        assert served["schemaName"] == schema.name
+        assert served["schemaEncoding"] == schema.encoding
+        assert served["schema"] == schema.data.decode()
+    # the same encoding: what the client got is byte for byte the MCAP file's message
+    recorded = {msg.log_time: msg.data for msg in back.by_topic("/estimate/pose")}
+    for log_time, payload in received:
+        assert recorded[log_time] == payload
+
+    summary = _summary(tmp_path, "run")
+    assert summary["live_url"] == f"ws://127.0.0.1:{port}"
+    assert summary["live_clients"] == 1
+    diagnostics = [d["message"] for d in back.decoded("/diagnostics")]
+    assert any("Foxglove WebSocket server on ws://127.0.0.1" in d for d in diagnostics)
+
+
+def test_stalled_client_costs_no_tick(tmp_path: Path) -> None:
+    """An offline run (ticks as fast as the pipeline goes: a blocked publisher would hold
+    the run up) with a client that subscribes to every channel and stops reading: the
+    same ticks and bit-identical estimates as the same run without a client, the MCAP
+    file complete, and the lagging client reported."""
+    seconds = "30"
+    base = _start(tmp_path, "base", "--offline", "--duration", seconds, port=None)
+    port = _free_port()
+    proc = _start(tmp_path, "stalled", "--offline", "--duration", seconds, port=port)
+
+    async def stalled_client() -> None:
+        ws = await _connect(port, rcvbuf=4096)
+        channels = await _advertised(ws, STATIC_TOPICS)
+        subs = [{"id": k, "channelId": c["id"]} for k, c in enumerate(channels.values())]
+        await ws.send(json.dumps({"op": "subscribe", "subscriptions": subs}))
+        ws.transport.pause_reading()  # and never read again
+        while proc.poll() is None:
+            await asyncio.sleep(0.05)
+        ws.transport.abort()
+
+    try:
+        asyncio.run(stalled_client())
+    finally:
+        assert proc.wait(120) == 0, (tmp_path / "stalled.stderr").read_text()
+        assert base.wait(120) == 0, (tmp_path / "base.stderr").read_text()
+    stalled, alone = _summary(tmp_path, "stalled"), _summary(tmp_path, "base")
+    assert stalled["ticks"] == alone["ticks"] == 3000
+    assert stalled["missed"] == alone["missed"] == 0
+    assert stalled["messages_dropped"] == alone["messages_dropped"] == 0
+    assert stalled["live_clients"] == 1
+    assert stalled["live_lag_reports"] >= 1  # the stalled client lost messages, reported
+    a = read_tolerant(only_mcap(tmp_path / "stalled"))
+    b = read_tolerant(only_mcap(tmp_path / "base"))
+    assert a.complete and b.complete
+    assert len(a.by_topic("/daq/timing")) == len(b.by_topic("/daq/timing")) == 3000
+
+    def states(back: Any) -> list[dict[str, Any]]:  # t_ns: the run's own monotonic clock
+        return [
+            {k: v for k, v in d.items() if k != "t_ns"} for d in back.decoded("/estimate/state")
+        ]
+
+    assert states(a) == states(b)
+    lag = [
+        d["message"] for d in a.decoded("/diagnostics") if "not reading fast enough" in d["message"]
+    ]
+    assert lag and all(d.startswith("live view: outbox for client 127.0.0.1:") for d in lag)
+
+
+def test_a_port_in_use_is_a_warning_not_a_crash(tmp_path: Path) -> None:
+    with socket.socket() as busy:
+        busy.bind(("127.0.0.1", 0))
+        busy.listen()
+        port = busy.getsockname()[1]
+        proc = _start(tmp_path, "busy", "--duration", "1", port=port)
+        assert proc.wait(60) == 0
+    stderr = (tmp_path / "busy.stderr").read_text()
+    assert f"live view: cannot listen on 127.0.0.1:{port}" in stderr
+    assert "Traceback" not in stderr
+    back = read_tolerant(only_mcap(tmp_path / "busy"))
+    warnings = [d for d in back.decoded("/diagnostics") if "cannot listen" in d["message"]]
+    assert warnings and warnings[0]["level"] == m.LOG_WARNING
+    summary = _summary(tmp_path, "busy")
+    assert summary["live_url"] == "" and summary["ticks"] > 0
+
+
+@pytest.mark.parametrize("host", ["127.0.0.1", "::1", "0.0.0.0", "localhost"])
+def test_live_host_accepts_addresses(host: str) -> None:
+    assert LiveConfig(host=host).host == host
+
+
+@pytest.mark.parametrize("host", ["robot.local", "127.0.0.256", "", "http://127.0.0.1"])
+def test_live_host_refuses_names(host: str) -> None:
+    with pytest.raises(ValueError, match="IP address"):
+        LiveConfig(host=host)
+
+
+def test_live_defaults_are_loopback_8765() -> None:
+    cfg = LiveConfig()
+    assert (cfg.enabled, cfg.host, cfg.port) == (True, "127.0.0.1", 8765)
+    with pytest.raises(ValueError):
+        LiveConfig(port=65536)
