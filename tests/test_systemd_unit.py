@@ -9,7 +9,7 @@ and puts the drop-in beside it in ``posd.service.d/`` (systemd-analyze adds the 
 directory to the search path, so the drop-in is loaded too). ``verify`` exits 0 on
 unknown keys and bad values ("Unknown key ..., ignoring"), so any line it prints fails
 the test. ``security --offline=true --threshold=N`` exits non-zero when the exposure
-(0.0-10.0, printed) times 10 exceeds N: ``--threshold=25`` is exposure <= 2.5.
+(0.0-10.0, printed) times 10 exceeds N: ``--threshold=20`` is exposure <= 2.0.
 Nothing is installed; without systemd-analyze the tests skip, saying so.
 """
 
@@ -30,7 +30,7 @@ DROP_IN = SYSTEMD_DIR / "posd.service.d" / "can-bridge.conf.example"
 UDEV_RULE = SYSTEMD_DIR / "99-posd-uio.rules"
 SYSUSERS = SYSTEMD_DIR / "posd.sysusers.conf"
 INSTALLED_EXEC = "/opt/posd/bin/posd"
-EXPOSURE_MAX = 2.5
+EXPOSURE_MAX = 2.0  # issue 15: with the live view's AF_INET/AF_INET6 (1.5 measured)
 
 ANALYZE = shutil.which("systemd-analyze")
 needs_analyze = pytest.mark.skipif(
@@ -97,7 +97,7 @@ def test_verify_does_load_the_drop_in(tmp_path: Path) -> None:
 
 
 @needs_analyze
-def test_security_exposure_at_most_2_5(tmp_path: Path) -> None:
+def test_security_exposure_at_most_2_0(tmp_path: Path) -> None:
     unit = _staged(tmp_path, with_drop_in=False)
     proc = _analyze(
         "security",
@@ -150,7 +150,12 @@ def test_unit_settings_the_issue_asks_for() -> None:
         assert one(key) == "yes", key
     assert one("DevicePolicy") == "closed"
     assert s["DeviceAllow"] == ["char-uio rw"]
-    assert one("RestrictAddressFamilies").split() == ["AF_UNIX", "AF_CAN"]
+    # the live view ([live], services/live.py): IP sockets, on the loopback only
+    assert one("RestrictAddressFamilies").split() == ["AF_UNIX", "AF_CAN", "AF_INET", "AF_INET6"]
+    assert s["IPAddressAllow"] == ["localhost"] and s["IPAddressDeny"] == ["any"]
+    from services.config import LiveConfig
+
+    assert LiveConfig().host == "127.0.0.1"  # what IPAddressAllow=localhost lets through
     assert s["SystemCallFilter"][0] == "@system-service"
     assert one("CPUSchedulingPolicy") in ("fifo", "rr")
     assert 1 <= int(one("CPUSchedulingPriority")) <= 99
