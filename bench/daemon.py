@@ -1,6 +1,7 @@
 """Benchmark of the acquisition daemon on the virtual backend.
 
     python -m bench.daemon --seconds 60 --json PATH [--config FILE]
+        [--live-client none|reading|stalled|off|all]
 
 Runs the real daemon (:class:`services.daemon.Daemon`, same code as ``posd run``) in this
 process for ``--seconds`` of real time and reports what it measured:
@@ -16,6 +17,14 @@ process for ``--seconds`` of real time and reports what it measured:
 
 Targets: lateness p99 <= 2 ms, max <= 10 ms, no missed tick in a 10-minute run (issue 4);
 CPU <= 4 % of one core and the MCAP writer thread <= 60 us of CPU per tick (issue 14).
+
+``--live-client``: the live view (``[live]``, on a free port) with no client (``none``,
+the default), a Foxglove WebSocket client in another process that subscribes to every
+channel and reads everything (``reading``: also its first message's latency after
+subscribing) or stops reading after subscribing (``stalled``), or the live view off
+(``off``); ``all`` runs none, reading and stalled one after the other and compares them:
+with a client, 0 missed ticks and at most +1.5 points of CPU (issue 15). The CPU is the
+daemon process's (the client's own is not counted).
 The machine is shared; the figures are printed as measured, with the load average at
 start and end.
 """
@@ -31,6 +40,10 @@ import tempfile
 import time
 from pathlib import Path
 from typing import Any
+
+LIVE_MODES = ("none", "reading", "stalled", "off")
+LIVE_CPU_POINTS_MAX = 1.5
+"""issue 15: a live client may cost at most this many points of CPU % over none"""
 
 TARGETS = {
     "lateness_p99_ms": 2.0,
@@ -64,9 +77,81 @@ def _timing_medians(files: list[str]) -> dict[str, float]:
     }
 
 
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def _client_main(mode: str, port: int, report: str) -> int:
+    """The live client process (``--serve-client``): connect, subscribe to every channel
+    advertised within 1 s, then read everything (``reading``) or nothing (``stalled``)
+    until the daemon closes the connection; writes what it got to ``report`` (JSON)."""
+    import asyncio
+    import socket
+
+    import websockets
+
+    stats: dict[str, Any] = {"mode": mode, "messages": 0, "bytes": 0, "channels": 0}
+
+    async def session() -> None:
+        deadline = time.monotonic() + 60.0
+        while True:
+            try:
+                ws = await websockets.connect(
+                    f"ws://127.0.0.1:{port}", subprotocols=["foxglove.sdk.v1"], max_size=None
+                )
+                break
+            except OSError:
+                if time.monotonic() > deadline:
+                    raise
+                await asyncio.sleep(0.05)
+        channels: dict[int, str] = {}
+        until = time.monotonic() + 1.0
+        while time.monotonic() < until:
+            try:
+                frame = await asyncio.wait_for(ws.recv(), max(0.01, until - time.monotonic()))
+            except TimeoutError:
+                break
+            if isinstance(frame, str):
+                msg = json.loads(frame)
+                if msg["op"] == "advertise":
+                    channels.update({c["id"]: c["topic"] for c in msg["channels"]})
+        subs = [{"id": k, "channelId": cid} for k, cid in enumerate(channels)]
+        await ws.send(json.dumps({"op": "subscribe", "subscriptions": subs}))
+        subscribed = time.monotonic()
+        stats["channels"] = len(subs)
+        if mode == "stalled":
+            sock = ws.transport.get_extra_info("socket")
+            if sock is not None:
+                sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
+            ws.transport.pause_reading()
+        try:
+            async for frame in ws:
+                if isinstance(frame, bytes) and frame[:1] == b"\x01":
+                    if not stats["messages"]:
+                        stats["first_message_s"] = time.monotonic() - subscribed
+                    stats["messages"] += 1
+                    stats["bytes"] += len(frame)
+        except websockets.ConnectionClosed:
+            pass
+
+    asyncio.run(session())
+    Path(report).write_text(json.dumps(stats))
+    return 0
+
+
 def run(
-    seconds: float, config: str | None, out_dir: str, realtime_priority: int | None = None
+    seconds: float,
+    config: str | None,
+    out_dir: str,
+    realtime_priority: int | None = None,
+    live_client: str = "none",
 ) -> dict[str, Any]:
+    import subprocess
+
     from services.config import load_config
     from services.daemon import Daemon
     from services.sd_notify import Notifier
@@ -74,12 +159,37 @@ def run(
     cli: dict[str, Any] = {"daq.duration_s": seconds, "mcap.out_dir": out_dir}
     if realtime_priority is not None:
         cli["daq.realtime_priority"] = realtime_priority
+    port = _free_port()
+    cli["live.port"] = port
+    cli["live.enabled"] = live_client != "off"
     cfg = load_config(config, cli=cli)
+    client = None
+    report = Path(out_dir) / f"live-client-{live_client}.json"
+    if live_client in ("reading", "stalled"):
+        client = subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "bench.daemon",
+                "--serve-client",
+                live_client,
+                *("--port", str(port)),
+                *("--json", str(report)),
+            ]
+        )
     load_start = os.getloadavg()
     daemon = Daemon(cfg, config_source=config or "", notifier=Notifier({}))
     wall0 = time.monotonic()
     summary = daemon.run()
     wall = time.monotonic() - wall0
+    client_stats: dict[str, Any] = {}
+    if client is not None:
+        try:
+            client.wait(30)
+            client_stats = json.loads(report.read_text())
+        except (subprocess.TimeoutExpired, OSError, ValueError):
+            client.kill()
+            client.wait()
     result: dict[str, Any] = {
         "seconds": seconds,
         "wall_s": wall,
@@ -105,6 +215,13 @@ def run(
         "loadavg_start": load_start,
         "loadavg_end": os.getloadavg(),
         "cpus": os.cpu_count(),
+        "live_client": live_client,
+        "live_url": summary.live_url,
+        "live_clients": summary.live_clients,
+        "live_lag_reports": summary.live_lag_reports,
+        "live_client_messages": client_stats.get("messages"),
+        "live_client_channels": client_stats.get("channels"),
+        "live_first_message_s": client_stats.get("first_message_s"),
     }
     result.update(_timing_medians(summary.files))
     result["targets"] = TARGETS
@@ -119,6 +236,16 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--json", metavar="PATH", default=None)
     parser.add_argument("--keep", metavar="DIR", default=None, help="keep the MCAP files here")
     parser.add_argument(
+        "--live-client",
+        choices=(*LIVE_MODES, "all"),
+        default="none",
+        help="the live view with no client (none), a client reading everything (reading), "
+        "a client that stopped reading (stalled), the live view off (off), or none, "
+        "reading and stalled in turn (all)",
+    )
+    parser.add_argument("--serve-client", choices=("reading", "stalled"), help=argparse.SUPPRESS)
+    parser.add_argument("--port", type=int, help=argparse.SUPPRESS)
+    parser.add_argument(
         "--realtime-priority",
         type=int,
         default=None,
@@ -126,8 +253,51 @@ def main(argv: list[str] | None = None) -> int:
         help="run the daemon under SCHED_FIFO priority N (needs CAP_SYS_NICE)",
     )
     args = parser.parse_args(argv)
-    with tempfile.TemporaryDirectory(prefix="posd-bench-") as tmp:
-        result = run(args.seconds, args.config, args.keep or tmp, args.realtime_priority)
+    if args.serve_client:
+        return _client_main(args.serve_client, args.port, args.json)
+    modes = ["none", "reading", "stalled"] if args.live_client == "all" else [args.live_client]
+    runs: dict[str, dict[str, Any]] = {}
+    for mode in modes:
+        with tempfile.TemporaryDirectory(prefix="posd-bench-") as tmp:
+            runs[mode] = run(
+                args.seconds, args.config, args.keep or tmp, args.realtime_priority, mode
+            )
+        if len(modes) > 1:
+            print(_report(runs[mode]) + "\n")
+    result = dict(runs[modes[0]])
+    if len(modes) > 1:
+        result["live_runs"] = runs
+        base = runs["none"]["cpu_percent"]
+        result["live_cpu_points"] = {m: r["cpu_percent"] - base for m, r in runs.items()}
+        result["live_meets"] = {
+            m: r["missed"] == 0 and r["cpu_percent"] - base <= LIVE_CPU_POINTS_MAX
+            for m, r in runs.items()
+            if m != "none"
+        }
+        print(
+            "bench.daemon live view: "
+            + "; ".join(
+                f"{m}: missed {r['missed']}, CPU {r['cpu_percent']:.2f} % "
+                f"({r['cpu_percent'] - base:+.2f} points)"
+                + (
+                    f", first message {1e3 * r['live_first_message_s']:.0f} ms"
+                    if r.get("live_first_message_s") is not None
+                    else ""
+                )
+                + (f", lag reports {r['live_lag_reports']}" if m == "stalled" else "")
+                for m, r in runs.items()
+            )
+            + f" (target with a client: 0 missed, <= +{LIVE_CPU_POINTS_MAX} points): "
+            + ", ".join(f"{m} {'yes' if v else 'NO'}" for m, v in result["live_meets"].items())
+        )
+    else:
+        print(_report(result))
+    if args.json:
+        Path(args.json).write_text(json.dumps(result, indent=2) + "\n")
+    return 0
+
+
+def _report(result: dict[str, Any]) -> str:
     prio = result["realtime_priority"]
     scheduler = f"SCHED_FIFO {prio}" if prio else "normal"
     lines = [
@@ -141,6 +311,20 @@ def main(argv: list[str] | None = None) -> int:
         f"  missed    {result['missed']} slots, late {result['late']} "
         f"(> {result['late_tolerance_ms']:g} ms), overruns {result['overruns']}",
         f"  CPU       {result['cpu_percent']:.1f} % of one core (target <= 4)",
+        f"  live view {result['live_client']}"
+        + (f" client at {result['live_url']}" if result["live_url"] else " (off)")
+        + (
+            f": got {result['live_client_messages']} messages on "
+            f"{result['live_client_channels']} channels"
+            if result["live_client_messages"] is not None
+            else ""
+        )
+        + (
+            f", first {1e3 * result['live_first_message_s']:.1f} ms after subscribing"
+            if result["live_first_message_s"] is not None
+            else ""
+        )
+        + f", lagging-client reports {result['live_lag_reports']}",
         f"  MCAP      {result['mcap_bytes_per_s'] / 1e3:.1f} kB/s, "
         f"{result['messages_dropped']} messages dropped",
     ]
@@ -155,10 +339,7 @@ def main(argv: list[str] | None = None) -> int:
         "  meets     "
         + ", ".join(f"{k} {'yes' if v else 'NO'}" for k, v in result["meets"].items())
     )
-    print("\n".join(lines))
-    if args.json:
-        Path(args.json).write_text(json.dumps(result, indent=2) + "\n")
-    return 0
+    return "\n".join(lines)
 
 
 if __name__ == "__main__":
