@@ -87,8 +87,8 @@ class LiveServer:
         self._subscribed: dict[int, int] = {}
         """SDK channel id -> number of clients subscribed to it"""
         self._live: dict[str, Any] = {}
-        """topic -> SDK channel, only channels with a subscriber (read by the writer
-        thread without a lock: replaced, never mutated)"""
+        """topic -> the SDK channel's ``log``, only channels with a subscriber (read by
+        the writer thread without a lock: replaced, never mutated)"""
         self._lock = threading.Lock()
         self._reports: collections.deque[tuple[int, str]] = collections.deque(maxlen=100)
         self._tap: _SdkLogTap | None = None
@@ -113,7 +113,18 @@ class LiveServer:
         sdk_log.addHandler(self._tap)
         sdk_log.propagate = False  # its connection chatter goes to /diagnostics, not stderr
         sdk_log.setLevel(logging.INFO)
-        foxglove.set_log_level(logging.INFO)  # forward the SDK's logs (first call only)
+        # forward the SDK's logs (the first call only); it would also call
+        # logging.basicConfig on a process that has no root handler: a placeholder
+        # handler keeps the process's logging as it was
+        root = logging.getLogger()
+        placeholder = None if root.handlers else logging.NullHandler()
+        if placeholder is not None:
+            root.addHandler(placeholder)
+        try:
+            foxglove.set_log_level(logging.INFO)
+        finally:
+            if placeholder is not None:
+                root.removeHandler(placeholder)
         self._context = foxglove.Context()
         for topic, encoder in topics:
             self.add_channel(topic, encoder)
@@ -155,9 +166,9 @@ class LiveServer:
         for topic, log_time_ns, data, _publish in records:
             if topic not in channels:
                 self._advertise(topic)
-            channel = self._live.get(topic)
-            if channel is not None:
-                channel.log(data, log_time=log_time_ns)
+            log_message = self._live.get(topic)
+            if log_message is not None:
+                log_message(data, log_time_ns)
                 n += 1
                 last = log_time_ns
         server = self._server
@@ -212,8 +223,8 @@ class LiveServer:
             else:
                 self._subscribed.pop(channel_id, None)
             self.stats.subscriptions = max(0, self.stats.subscriptions + delta)
-            self._live = {
-                t: ch
+            self._live = {  # the native channel's log: the Python wrapper costs ~1 us
+                t: ch.base.log
                 for t, ch in self._channels.items()
                 if ch is not None and ch.id() in self._subscribed
             }
