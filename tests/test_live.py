@@ -277,3 +277,53 @@ def test_live_defaults_are_loopback_8765() -> None:
     assert (cfg.enabled, cfg.host, cfg.port) == (True, "127.0.0.1", 8765)
     with pytest.raises(ValueError):
         LiveConfig(port=65536)
+
+
+def test_only_subscribed_channels_are_served_in_process() -> None:
+    """LiveServer alone: what a client subscribes to it gets, byte for byte, with the
+    record's log time; nothing else, and nothing once it unsubscribed."""
+    from daq.pipeline import encoder_for_topic
+    from services.live import LiveServer
+
+    live = LiveServer("127.0.0.1", 0)
+    live.start([(t, encoder_for_topic(t)) for t in ("/estimate/pose", "/tf")])
+    assert live.port > 0 and live.url == f"ws://127.0.0.1:{live.port}"
+
+    async def until(condition: Any) -> None:
+        deadline = time.monotonic() + 5.0
+        while not condition():
+            assert time.monotonic() < deadline
+            await asyncio.sleep(0.01)
+
+    async def client() -> list[tuple[int, int, bytes]]:
+        ws = await _connect(live.port)
+        try:
+            channels = await _advertised(ws, {"/estimate/pose", "/tf", "/fusion/status/gyro"})
+            sub = {"id": 9, "channelId": channels["/tf"]["id"]}
+            await ws.send(json.dumps({"op": "subscribe", "subscriptions": [sub]}))
+            await until(lambda: live.stats.subscriptions == 1)
+            live.publish([("/estimate/pose", 1, b'{"a":1}', 0), ("/tf", 2, b'{"b":2}', 0)])
+            got = []
+            while not got:
+                frame = await asyncio.wait_for(ws.recv(), 5)
+                if isinstance(frame, bytes) and frame[0] == MESSAGE_DATA:
+                    got.append(_data(frame))
+            await ws.send(json.dumps({"op": "unsubscribe", "subscriptionIds": [9]}))
+            await until(lambda: live.stats.subscriptions == 0)
+            live.publish([("/tf", 3, b'{"b":3}', 0)])
+            with contextlib.suppress(TimeoutError):
+                while True:
+                    frame = await asyncio.wait_for(ws.recv(), 0.3)
+                    if isinstance(frame, bytes) and frame[0] == MESSAGE_DATA:
+                        got.append(_data(frame))
+            return got
+        finally:
+            await ws.close()
+
+    try:
+        # a topic first seen in a batch is advertised on the spot (before the client)
+        live.publish([("/fusion/status/gyro", 0, b"{}", 0)])
+        assert asyncio.run(client()) == [(9, 2, b'{"b":2}')]
+        assert live.stats.messages_published == 1
+    finally:
+        assert live.stop()
