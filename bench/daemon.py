@@ -278,7 +278,8 @@ def main(argv: list[str] | None = None) -> int:
             "bench.daemon live view: "
             + "; ".join(
                 f"{m}: missed {r['missed']}, CPU {r['cpu_percent']:.2f} % "
-                f"({r['cpu_percent'] - base:+.2f} points)"
+                f"({r['cpu_percent'] - base:+.2f} points; MCAP writer thread, which "
+                f"publishes, {r['writer_cpu_us_per_tick']:.0f} us per tick)"
                 + (
                     f", first message {1e3 * r['live_first_message_s']:.0f} ms"
                     if r.get("live_first_message_s") is not None
