@@ -5,8 +5,9 @@ timeouts, a backend implements one small raw read.
 
 - :class:`CounterChannel` / :class:`CodeChannel`: :meth:`Channel.read` calls the
   backend's ``_read_raw(timeout_s)``, turns driver failures into invalid samples with a
-  reason, checks staleness, unwraps counters (:mod:`hal.counter`), checks code rails and
-  the physical range, and returns a frozen :class:`hal.types.Sample`.
+  reason, checks staleness, unwraps counters (:mod:`hal.counter`: roll-over, jumps beyond
+  the speed limit, one-sample spikes beyond the wheel acceleration limit), checks code
+  rails and the physical range, and returns a frozen :class:`hal.types.Sample`.
 - :class:`Backend`: opens/closes the device, owns one channel per configured role and
   offers :meth:`Backend.read_all` (one :class:`hal.types.Snapshot` per 10 ms tick).
 
@@ -39,7 +40,7 @@ from pydantic import BaseModel, ConfigDict
 from hal.calibration import CounterCalibration, LinearCalibration
 from hal.clock import monotonic_ns
 from hal.config import CodeChannelConfig, CounterChannelConfig, HalConfig, validate_options
-from hal.counter import CounterUnwrapper
+from hal.counter import MAX_WHEEL_ACCEL_MPS2, CounterUnwrapper
 from hal.errors import (
     BackendClosedError,
     ConfigError,
@@ -181,6 +182,7 @@ class CounterChannel(Channel):
             config.bits,
             max_jump_counts=config.max_jump_counts,
             max_speed_mps=config.max_speed_mps,
+            max_accel_mps2=MAX_WHEEL_ACCEL_MPS2,
             metres_per_count=calibration.metres_per_count,
             invert=config.invert,
         )

@@ -26,7 +26,7 @@ from hal.config import (
     load_hal_config,
     parse_hal_config,
 )
-from hal.counter import CounterUnwrapper
+from hal.counter import MAX_WHEEL_ACCEL_MPS2, CounterUnwrapper
 from hal.errors import (
     BackendClosedError,
     BackendNotFoundError,
@@ -243,6 +243,12 @@ def test_counter_jump_is_an_invalid_sample_and_the_count_holds() -> None:
     after = ch.read(3)
     assert after.valid and after.count == 60
     assert ch.faults == 1 and ch.reads == 4
+
+
+def test_counter_channel_runs_the_spike_test_at_the_wheel_acceleration_bound() -> None:
+    # (the test itself: tests/test_counter_glitch.py)
+    ch = ScriptedCounter(counter_config(bits=16), [])
+    assert ch.unwrapper.max_accel_mps2 == MAX_WHEEL_ACCEL_MPS2 == pytest.approx(98.0665)
 
 
 def test_counter_raw_beyond_width_is_a_decode_error() -> None:
