@@ -39,16 +39,20 @@ def _free_port() -> int:
         return int(s.getsockname()[1])
 
 
-def _config(tmp_path: Path, port: int) -> Path:
+def _config(tmp_path: Path, port: int, extra: str = "") -> Path:
     path = tmp_path / "live.toml"
     text = (ROOT / "configs" / "virtual.toml").read_text()
-    path.write_text(f"{text}\n[live]\nport = {port}\n")
+    path.write_text(f"{text}\n[live]\nport = {port}\n{extra}")
     return path
 
 
-def _start(tmp_path: Path, name: str, *args: str, port: int | None) -> subprocess.Popen[str]:
+def _start(
+    tmp_path: Path, name: str, *args: str, port: int | None, extra: str = ""
+) -> subprocess.Popen[str]:
     out = tmp_path / name
-    config = _config(tmp_path, port) if port is not None else ROOT / "configs" / "virtual.toml"
+    config = (
+        _config(tmp_path, port, extra) if port is not None else ROOT / "configs" / "virtual.toml"
+    )
     cmd = [*POSD, "run", "--config", str(config), "--out", str(out), "--json"]
     cmd += [str(tmp_path / f"{name}.json"), *args]
     env = posd_env()
@@ -201,10 +205,16 @@ def test_stalled_client_costs_no_tick(tmp_path: Path) -> None:
     the run up) with a client that subscribes to every channel and stops reading: the
     same ticks and bit-identical estimates as the same run without a client, the MCAP
     file complete, and the lagging client reported."""
-    seconds = "30"
+    seconds = "40"  # ~3 s of offline ticks: the stall fills the buffers in well under 1 s
     base = _start(tmp_path, "base", "--offline", "--duration", seconds, port=None)
     port = _free_port()
-    proc = _start(tmp_path, "stalled", "--offline", "--duration", seconds, port=port)
+    proc = _start(
+        tmp_path,
+        "stalled",
+        *("--offline", "--duration", seconds),
+        port=port,
+        extra="backlog_messages = 16\n",
+    )
 
     async def stalled_client() -> None:
         ws = await _connect(port, rcvbuf=4096)
@@ -222,7 +232,7 @@ def test_stalled_client_costs_no_tick(tmp_path: Path) -> None:
         assert proc.wait(120) == 0, (tmp_path / "stalled.stderr").read_text()
         assert base.wait(120) == 0, (tmp_path / "base.stderr").read_text()
     stalled, alone = _summary(tmp_path, "stalled"), _summary(tmp_path, "base")
-    assert stalled["ticks"] == alone["ticks"] == 3000
+    assert stalled["ticks"] == alone["ticks"] == 4000
     assert stalled["missed"] == alone["missed"] == 0
     assert stalled["messages_dropped"] == alone["messages_dropped"] == 0
     assert stalled["live_clients"] == 1
@@ -230,7 +240,7 @@ def test_stalled_client_costs_no_tick(tmp_path: Path) -> None:
     a = read_tolerant(only_mcap(tmp_path / "stalled"))
     b = read_tolerant(only_mcap(tmp_path / "base"))
     assert a.complete and b.complete
-    assert len(a.by_topic("/daq/timing")) == len(b.by_topic("/daq/timing")) == 3000
+    assert len(a.by_topic("/daq/timing")) == len(b.by_topic("/daq/timing")) == 4000
 
     def states(back: Any) -> list[dict[str, Any]]:  # t_ns: the run's own monotonic clock
         return [
