@@ -93,6 +93,7 @@ def _client_main(mode: str, port: int, report: str) -> int:
     import socket
 
     import websockets
+    from websockets.typing import Subprotocol
 
     stats: dict[str, Any] = {"mode": mode, "messages": 0, "bytes": 0, "channels": 0}
 
@@ -101,7 +102,9 @@ def _client_main(mode: str, port: int, report: str) -> int:
         while True:
             try:
                 ws = await websockets.connect(
-                    f"ws://127.0.0.1:{port}", subprotocols=["foxglove.sdk.v1"], max_size=None
+                    f"ws://127.0.0.1:{port}",
+                    subprotocols=[Subprotocol("foxglove.sdk.v1")],
+                    max_size=None,
                 )
                 break
             except OSError:

@@ -292,11 +292,15 @@ def test_live_defaults_are_loopback_8765() -> None:
 def test_only_subscribed_channels_are_served_in_process() -> None:
     """LiveServer alone: what a client subscribes to it gets, byte for byte, with the
     record's log time; nothing else, and nothing once it unsubscribed."""
-    from daq.pipeline import encoder_for_topic
     from services.live import LiveServer
 
     live = LiveServer("127.0.0.1", 0)
-    live.start([(t, encoder_for_topic(t)) for t in ("/estimate/pose", "/tf")])
+    live.start(
+        [
+            ("/estimate/pose", m.encoder_for(m.POSE_IN_FRAME)),
+            ("/tf", m.encoder_for(m.FRAME_TRANSFORM)),
+        ]
+    )
     assert live.port > 0 and live.url == f"ws://127.0.0.1:{live.port}"
 
     async def until(condition: Any) -> None:
@@ -313,7 +317,7 @@ def test_only_subscribed_channels_are_served_in_process() -> None:
             await ws.send(json.dumps({"op": "subscribe", "subscriptions": [sub]}))
             await until(lambda: live.stats.subscriptions == 1)
             live.publish([("/estimate/pose", 1, b'{"a":1}', 0), ("/tf", 2, b'{"b":2}', 0)])
-            got = []
+            got: list[tuple[int, int, bytes]] = []
             while not got:
                 frame = await asyncio.wait_for(ws.recv(), 5)
                 if isinstance(frame, bytes) and frame[0] == MESSAGE_DATA:
