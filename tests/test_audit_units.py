@@ -488,3 +488,17 @@ def test_a_config_recorded_before_the_track_tolerance_moved_still_replays() -> N
     }
     with pytest.raises(AuditError, match=r"x\.mcap: .*fusion\.track_sigma_fraction = 0\.05"):
         _upgraded({"fusion": {"track_sigma_fraction": 0.05}}, Path("x.mcap"))
+
+
+def test_export_and_plot_show_a_progress_bar_with_an_eta(
+    daemon_log: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from services.audit.export import export_log
+
+    export_log(daemon_log, fmt="tum", topics=None, out_dir=tmp_path / "tum", progress=True)
+    err = capsys.readouterr().err
+    last = err.rstrip("\n").split("\r")[-1]
+    assert last.startswith(f"export {daemon_log.name} [{'#' * 30}] 100.0% ")
+    assert "MB/s  ETA 0:00" in last and err.endswith("\n")
+    export_log(daemon_log, fmt="tum", topics=None, out_dir=tmp_path / "quiet")
+    assert capsys.readouterr().err == ""  # no bar unless asked (or on a terminal)

@@ -18,6 +18,9 @@ from typing import Any
 
 from services.audit.errors import AuditError
 from services.audit.mcap_read import watching
+from services.progress import wanted
+
+_PROGRESS_HELP = "show the progress bar (rate, ETA) even when stderr is not a terminal"
 
 EXIT_OK = 0
 EXIT_FINDING = 1
@@ -91,8 +94,7 @@ def _add_replay(sub: Any) -> None:
     p.add_argument("--config", metavar="FILE", help="replay with this config instead")
     out = "write the replayed log here (default with --config: LOG-replay.mcap)"
     p.add_argument("--out", metavar="NEW.mcap", help=out)
-    bar = "show the progress bar even when stderr is not a terminal"
-    p.add_argument("--progress", action="store_true", help=bar)
+    p.add_argument("--progress", action="store_true", help=_PROGRESS_HELP)
     p.add_argument("--json", metavar="PATH", help="also write the comparison as JSON")
 
 
@@ -100,9 +102,12 @@ def _cmd_replay(args: argparse.Namespace) -> int:
     from services.audit.export import write_json
     from services.audit.replay import replay_log
 
-    show = args.progress or sys.stderr.isatty()
     result = replay_log(
-        args.log, config_path=args.config, out=args.out, progress=show, continued=args.continued
+        args.log,
+        config_path=args.config,
+        out=args.out,
+        progress=wanted(args.progress),
+        continued=args.continued,
     )
     print(result.text())
     if args.json:
@@ -123,12 +128,19 @@ def _add_export(sub: Any) -> None:
     only = "only this topic (repeatable; default: all, or all pose topics for tum)"
     p.add_argument("--topic", action="append", metavar="TOPIC", help=only)
     p.add_argument("--out", metavar="DIR", required=True, help="output directory")
+    p.add_argument("--progress", action="store_true", help=_PROGRESS_HELP)
 
 
 def _cmd_export(args: argparse.Namespace) -> int:
     from services.audit.export import export_log
 
-    for path, rows in export_log(args.log, fmt=args.format, topics=args.topic, out_dir=args.out):
+    for path, rows in export_log(
+        args.log,
+        fmt=args.format,
+        topics=args.topic,
+        out_dir=args.out,
+        progress=wanted(args.progress),
+    ):
         print(f"{path}  ({rows} rows)")
     return EXIT_OK
 
@@ -144,12 +156,13 @@ def _add_plot(sub: Any) -> None:
     )
     p.add_argument("log", metavar="LOG.mcap")
     p.add_argument("--out", metavar="FILE.png", required=True)
+    p.add_argument("--progress", action="store_true", help=_PROGRESS_HELP)
 
 
 def _cmd_plot(args: argparse.Namespace) -> int:
     from services.audit.plot import plot_log
 
-    print(plot_log(args.log, args.out))
+    print(plot_log(args.log, args.out, progress=wanted(args.progress)))
     return EXIT_OK
 
 

@@ -28,6 +28,7 @@ from typing import Any, TextIO
 
 from services.audit.errors import AuditError, OutputError
 from services.audit.mcap_read import McapLog, decode
+from services.progress import ProgressBar
 
 _SUFFIX_UNITS = (
     ("_mps2", "m/s^2"),
@@ -202,6 +203,7 @@ def export_log(
     fmt: str,
     topics: list[str] | None,
     out_dir: str | os.PathLike[str],
+    progress: bool = False,
 ) -> list[tuple[Path, int]]:
     """Write the export files; returns ``(path, rows)`` per file written. Only JSON topics
     are exported (a log posd did not write may have others: they are left out)."""
@@ -243,8 +245,9 @@ def export_log(
         for topic in selected:
             files[topic] = _TumTopic(out / f"{file_stem(topic)}.tum", topic, log.path.name)
     t0: int | None = None
+    bar = ProgressBar(f"export {log.path.name}") if progress else None
     try:
-        for topic, log_time, _pub, payload in log.messages(selected):
+        for topic, log_time, _pub, payload in log.messages(selected, progress=bar):
             if t0 is None:
                 t0 = log_time
             try:
@@ -260,6 +263,8 @@ def export_log(
     finally:
         for f in files.values():
             f.close()
+        if bar is not None:
+            bar.finish()
     written = [(f.path, f.rows) for f in files.values()]
     for topic in selected:  # a topic without messages still gets its (empty) file
         if topic not in files:

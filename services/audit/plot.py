@@ -23,7 +23,8 @@ from typing import Any
 
 from services.audit.errors import AuditError, OutputError
 from services.audit.inspect import sigma_key
-from services.audit.mcap_read import McapLog, decode
+from services.audit.mcap_read import McapLog, ProgressFn, decode
+from services.progress import ProgressBar
 
 BIASES = (
     ("gyro_bias_rps", "gyro bias [rad/s]"),
@@ -65,7 +66,7 @@ def _pose_xy_theta(msg: dict[str, Any]) -> tuple[float, float, float]:
     return float(p["x"]), float(p["y"]), yaw
 
 
-def collect(log: McapLog) -> PlotData:
+def collect(log: McapLog, progress: ProgressFn | None = None) -> PlotData:
     data = PlotData()
     topics = [
         t
@@ -77,7 +78,7 @@ def collect(log: McapLog) -> PlotData:
     t0: int | None = None
     open_events: dict[str, int] = {}
     raw_events: list[tuple[int, int | None, str]] = []
-    for topic, log_time, _pub, payload in log.messages(topics):
+    for topic, log_time, _pub, payload in log.messages(topics, progress=progress):
         t0 = log_time if t0 is None else t0
         try:
             msg = decode(payload)
@@ -136,7 +137,9 @@ def _take(data: PlotData, topic: str, ts: float, msg: Any) -> None:
         column.append(value)
 
 
-def plot_log(log_path: str | os.PathLike[str], out: str | os.PathLike[str]) -> Path:
+def plot_log(
+    log_path: str | os.PathLike[str], out: str | os.PathLike[str], progress: bool = False
+) -> Path:
     """Write the PNG; returns its path. Raises :class:`AuditError` for a user mistake
     (and when matplotlib is missing)."""
     try:
@@ -158,7 +161,10 @@ def plot_log(log_path: str | os.PathLike[str], out: str | os.PathLike[str]) -> P
     ):
         raise OutputError(f"--out {out_path}: not writable")
     log = McapLog.open(log_path, full_pass=False)
-    data = collect(log)
+    bar = ProgressBar(f"plot {log.path.name}") if progress else None
+    data = collect(log, bar)
+    if bar is not None:
+        bar.finish()
     if not data.estimate.t:
         raise AuditError(f"{log.path}: no /estimate/state messages to plot")
     have_biases = [b for b in BIASES if b[0] in data.biases]

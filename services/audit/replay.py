@@ -59,6 +59,7 @@ from hal.types import ChannelKind, Reason, Role, Sample, Snapshot
 from services.assembly import build_pipeline, start_pose, vehicle_geometry
 from services.audit.errors import AuditError, OutputError
 from services.audit.mcap_read import McapLog, ProgressFn
+from services.progress import ProgressBar
 
 STATE_TOPIC = "/estimate/state"
 START_TOPIC = "/estimate/start"
@@ -700,38 +701,6 @@ class ReplayResult:
         return "\n".join(lines)
 
 
-class _Progress:
-    """A one-line progress bar on stderr."""
-
-    def __init__(self, label: str) -> None:
-        self.label = label
-        self._last = 0.0
-        self._total = 0
-        self._started = time.monotonic()
-
-    def __call__(self, done: int, total: int) -> None:
-        self._total = total
-        now = time.monotonic()
-        if now - self._last < 0.1 and done < total:
-            return
-        self._last = now
-        frac = done / total if total else 1.0
-        bar = "#" * int(30 * frac) + "." * (30 - int(30 * frac))
-        rate = done / max(now - self._started, 1e-9) / 1e6
-        sys.stderr.write(
-            f"\r{self.label} [{bar}] {100 * frac:5.1f}% {done / 1e6:.1f}/{total / 1e6:.1f} MB "
-            f"({rate:.1f} MB/s)"
-        )
-        sys.stderr.flush()
-
-    def finish(self, completed: bool) -> None:
-        if completed:  # at 100 %: the file's last bytes are its footer, not messages
-            self._last = 0.0
-            self(self._total, self._total)
-        sys.stderr.write("\n")
-        sys.stderr.flush()
-
-
 def replay_log(
     log_path: str | Path,
     *,
@@ -785,7 +754,7 @@ def replay_log(
         )
 
     writer = None if out_path is None else _ReplayWriter(out_path, log, config, source)
-    bar = _Progress(f"replay {log.path.name}") if progress else None
+    bar = ProgressBar(f"replay {log.path.name}") if progress else None
     # copied into the replayed log only: not read without one
     passthrough = tuple(t for t in PASS_THROUGH if t in log.topics() and writer is not None)
     replay = _Replay(log, make_pipeline, wall, writer)
