@@ -1,12 +1,16 @@
 """``posd plot``: one PNG of a run.
 
-Top: the trajectory in the navigation frame (the estimate, each baseline, the simulated
-truth when the log has it) with the change-detection events marked where the estimate
-was when they were detected. Below it, over time (s from the first estimate): the heading
-(estimate and truth, unwrapped), the estimated gyro bias and accelerometer biases with
-their 3-sigma band (the filter's residual variance of each error state), and the
-innovations of every aid normalised by their predicted standard deviation
-(``innovation / sqrt(S)``, so aids in different units share an axis; rejected ones
+Top: the trajectory in the navigation frame (the estimate, each baseline, the truth when
+the log has it), its axes fitted to the estimate and the truth (a baseline that wanders
+off, like the accelerometer-only one, is clipped and says so), with the change-detection
+events numbered where the estimate was when they were detected and listed in the legend
+(no two labels overlap). Below it, over time (s from the first message): the heading
+(estimate and truth, unwrapped); with a truth, the position (x, y) and heading error
+against it with the filter's own +-3 sigma; each sensor-error estimate (gyro and
+accelerometer biases, wheel scales, track correction) with its 3-sigma band (the filter's
+residual variance of each error state); and the innovations of every aid normalised by
+their predicted standard deviation (``innovation / sqrt(S)``, so aids in different units
+share a linear axis of +-8; points beyond sit on its edge as triangles; rejected ones
 crossed). Change-detection episodes are shaded in the time plots.
 
 matplotlib is the optional ``plot`` extra (``pip install 'posd[plot]'``).
@@ -30,7 +34,13 @@ BIASES = (
     ("gyro_bias_rps", "gyro bias [rad/s]"),
     ("accel_bias_x_mps2", "accel bias x [m/s²]"),
     ("accel_bias_y_mps2", "accel bias y [m/s²]"),
+    ("wheel_scale_left", "wheel scale left [1]"),
+    ("wheel_scale_right", "wheel scale right [1]"),
+    ("track_correction_m", "track correction [m]"),
 )
+"""the sensor-error estimates plotted, one panel each, with their 3-sigma band"""
+INNOVATION_CLIP = 8.0
+"""the innovation panel is linear within +-this many sigma; points beyond sit on its edge"""
 
 
 _PLOTTED = ("/estimate/state", "/truth/pose", "/diagnostics")
@@ -42,6 +52,8 @@ class _Track:
     x: list[float] = field(default_factory=list)
     y: list[float] = field(default_factory=list)
     theta: list[float] = field(default_factory=list)
+    cov: list[tuple[float, float, float]] = field(default_factory=list)
+    """the estimate's (var x, var y, var heading), m^2 and rad^2"""
 
 
 @dataclass
@@ -116,6 +128,9 @@ def _take(data: PlotData, topic: str, ts: float, msg: Any) -> None:
                 sigma = math.sqrt(max(float(cov[key]), 0.0)) if key else math.nan
                 biases.append((name, float(errors[name]), sigma))
         track = data.estimate
+        pose_cov = msg.get("pose_covariance")
+        if isinstance(pose_cov, list) and len(pose_cov) == 9:
+            track.cov.append((float(pose_cov[0]), float(pose_cov[4]), float(pose_cov[8])))
         for name, value, sigma in biases:
             vals, sig = data.biases.setdefault(name, ([], []))
             vals.append(value)
@@ -135,6 +150,97 @@ def _take(data: PlotData, topic: str, ts: float, msg: Any) -> None:
         track = data.truth if truth else data.baselines.setdefault(topic.split("/")[2], _Track())
     for column, value in zip((track.t, track.x, track.y, track.theta), [ts, *point], strict=True):
         column.append(value)
+
+
+def _errors_against_truth(data: PlotData) -> tuple[list[float], ...] | None:
+    """(t, x error, y error, heading error deg, sigma x, sigma y, sigma heading deg) at the
+    ticks that have a truth pose at the same log time; None without truth or covariance."""
+    est, truth = data.estimate, data.truth
+    if not truth.t or len(est.cov) != len(est.t):
+        return None
+    at = {t: i for i, t in enumerate(truth.t)}
+    cols: tuple[list[float], ...] = ([], [], [], [], [], [], [])
+    for i, t in enumerate(est.t):
+        j = at.get(t)
+        if j is None:
+            continue
+        vx, vy, vth = est.cov[i]
+        dth = math.remainder(est.theta[i] - truth.theta[j], math.tau)
+        for col, value in zip(
+            cols,
+            (
+                t,
+                est.x[i] - truth.x[j],
+                est.y[i] - truth.y[j],
+                math.degrees(dth),
+                math.sqrt(max(vx, 0.0)),
+                math.sqrt(max(vy, 0.0)),
+                math.degrees(math.sqrt(max(vth, 0.0))),
+            ),
+            strict=True,
+        ):
+            col.append(value)
+    return cols if cols[0] else None
+
+
+def _trajectory(ax: Any, data: PlotData, log: McapLog) -> None:
+    """The trajectory panel: axes fitted to the estimate and the truth (a baseline that
+    wanders off is clipped, and says so), the change-detection events numbered on the
+    track and listed in the legend, so that no two labels overlap."""
+    est = data.estimate
+    xs, ys = list(est.x) + list(data.truth.x), list(est.y) + list(data.truth.y)
+    x0, x1, y0, y1 = min(xs), max(xs), min(ys), max(ys)
+    margin = 0.08 * max(x1 - x0, y1 - y0, 1.0)
+    box = (x0 - margin, x1 + margin, y0 - margin, y1 + margin)
+    ax.plot(est.x, est.y, color="C0", lw=2.0, label="estimate (error-model filter)")
+    styles = ["--", "-.", ":", (0, (5, 1, 1, 1))]
+    for k, (name, b) in enumerate(sorted(data.baselines.items())):
+        style: dict[str, Any] = {"ls": styles[k % len(styles)], "lw": 1.1, "color": f"C{k + 2}"}
+        leaves = any(
+            not (box[0] <= x <= box[1] and box[2] <= y <= box[3])
+            for x, y in zip(b.x, b.y, strict=True)
+        )
+        note = " (leaves the frame: clipped)" if leaves else ""
+        ax.plot(b.x, b.y, **style, label=f"baseline: {name}{note}")
+    if data.truth.t:
+        ax.plot(data.truth.x, data.truth.y, color="k", lw=1.0, alpha=0.8, label="truth")
+    ax.plot(est.x[0], est.y[0], "o", color="C0", ms=7, label="start")
+    ax.plot(est.x[-1], est.y[-1], "s", color="C0", ms=7, label="end (estimate)")
+    # events at (nearly) the same place (e.g. detected while standing) share one number
+    span = max(x1 - x0, y1 - y0, 1e-6)
+    groups: list[tuple[float, float, list[str]]] = []
+    for start, _end, label in data.events:
+        i = min(range(len(est.t)), key=lambda i: abs(est.t[i] - start))  # nearest
+        x, y = est.x[i], est.y[i]
+        for gx, gy, labels in groups:
+            if math.hypot(x - gx, y - gy) < 0.03 * span:
+                labels.append(f"{start:.1f} s {label}")
+                break
+        else:
+            groups.append((x, y, [f"{start:.1f} s {label}"]))
+    for k, (x, y, labels) in enumerate(groups, start=1):
+        text = "; ".join(labels)
+        if len(text) > 70:
+            text = text[:67] + "..."
+        ax.plot(x, y, marker="*", color="C3", ms=13, mec="k", ls="none", label=f"{k}: {text}")
+        ax.annotate(
+            str(k),
+            (x, y),
+            textcoords="offset points",
+            xytext=(6, 4),
+            fontsize=8,
+            color="C3",
+            weight="bold",
+        )
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.set_xlim(box[0], box[1])
+    ax.set_ylim(box[2], box[3])
+    ax.set_xlabel("x [m] (navigation frame)")
+    ax.set_ylabel("y [m]")
+    ax.grid(True, alpha=0.3)
+    ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=7.5, borderaxespad=0.0)
+    torn = not log.report.complete
+    ax.set_title(f"{log.path.name}: trajectory" + (" (file not closed: recovered part)" * torn))
 
 
 def plot_log(
@@ -168,57 +274,14 @@ def plot_log(
     if not data.estimate.t:
         raise AuditError(f"{log.path}: no /estimate/state messages to plot")
     have_biases = [b for b in BIASES if b[0] in data.biases]
-    rows = 2 + len(have_biases) + (1 if data.innovations else 0)
+    est = data.estimate
+    errors = _errors_against_truth(data)
+    rows = 2 + (2 if errors else 0) + len(have_biases) + (1 if data.innovations else 0)
     ratios = [4.0] + [1.0] * (rows - 1)
     fig = plt.figure(figsize=(11, 4.5 + 2.0 * rows), layout="constrained")
     grid = fig.add_gridspec(rows, 1, height_ratios=ratios)
     ax_traj = fig.add_subplot(grid[0])
-    est = data.estimate
-    ax_traj.plot(est.x, est.y, color="C0", lw=2.0, label="estimate (error-model filter)")
-    styles = ["--", "-.", ":", (0, (5, 1, 1, 1))]
-    for k, (name, b) in enumerate(sorted(data.baselines.items())):
-        style: dict[str, Any] = {"ls": styles[k % len(styles)], "lw": 1.1, "color": f"C{k + 2}"}
-        ax_traj.plot(b.x, b.y, **style, label=f"baseline: {name}")
-    if data.truth.t:
-        ax_traj.plot(data.truth.x, data.truth.y, color="k", lw=1.0, alpha=0.8, label="truth")
-    ax_traj.plot(est.x[0], est.y[0], "o", color="C0", ms=7, label="start")
-    ax_traj.plot(est.x[-1], est.y[-1], "s", color="C0", ms=7, label="end (estimate)")
-    # events at (nearly) the same place (e.g. detected while standing) share one label
-    span = max(max(est.x) - min(est.x), max(est.y) - min(est.y), 1e-6)
-    groups: list[tuple[float, float, list[str]]] = []
-    for start, _end, label in data.events:
-        i = min(range(len(est.t)), key=lambda i: abs(est.t[i] - start))  # nearest
-        x, y = est.x[i], est.y[i]
-        for gx, gy, labels in groups:
-            if math.hypot(x - gx, y - gy) < 0.03 * span:
-                labels.append(f"{start:.1f} s {label}")
-                break
-        else:
-            groups.append((x, y, [f"{start:.1f} s {label}"]))
-    for k, (x, y, labels) in enumerate(groups):
-        legend = "change detected" if k == 0 else None
-        ax_traj.plot(x, y, marker="*", color="C3", ms=14, mec="k", ls="none", label=legend)
-        box = {"boxstyle": "round,pad=0.2", "fc": "white", "ec": "C3", "alpha": 0.8}
-        text = "\n".join(labels)
-        ax_traj.annotate(
-            text,
-            (x, y),
-            textcoords="offset points",
-            xytext=(8, -8),
-            va="top",
-            fontsize=7.5,
-            color="C3",
-            bbox=box,
-        )
-    ax_traj.set_aspect("equal", adjustable="datalim")
-    ax_traj.set_xlabel("x [m] (navigation frame)")
-    ax_traj.set_ylabel("y [m]")
-    ax_traj.grid(True, alpha=0.3)
-    ax_traj.legend(loc="best", fontsize=8)
-    torn = not log.report.complete
-    ax_traj.set_title(
-        f"{log.path.name}: trajectory" + (" (file not closed: recovered part)" * torn)
-    )
+    _trajectory(ax_traj, data, log)
     time_axes = []
     ax_head = fig.add_subplot(grid[1])
     ax_head.plot(est.t, np.unwrap(est.theta), color="C0", label="estimate")
@@ -227,8 +290,27 @@ def plot_log(
     ax_head.set_ylabel("heading [rad]")
     ax_head.legend(loc="best", fontsize=8)
     time_axes.append(ax_head)
-    for k, (name, label) in enumerate(have_biases):
-        ax = fig.add_subplot(grid[2 + k], sharex=ax_head)
+    row = 2
+    if errors:
+        t, ex, ey, eth, sx, sy, sth = (np.array(c) for c in errors)
+        ax = fig.add_subplot(grid[row], sharex=ax_head)
+        ax.fill_between(t, -3 * sx, 3 * sx, color="C0", alpha=0.15, lw=0, label="±3σ x")
+        ax.fill_between(t, -3 * sy, 3 * sy, color="C2", alpha=0.15, lw=0, label="±3σ y")
+        ax.plot(t, ex, color="C0", lw=1.0, label="x error")
+        ax.plot(t, ey, color="C2", lw=1.0, label="y error")
+        ax.set_ylabel("position error\nvs truth [m]")
+        ax.legend(loc="upper left", fontsize=8, ncol=4)
+        time_axes.append(ax)
+        ax = fig.add_subplot(grid[row + 1], sharex=ax_head)
+        ax.fill_between(t, -3 * sth, 3 * sth, color="C0", alpha=0.15, lw=0, label="±3σ")
+        ax.plot(t, eth, color="C0", lw=1.0, label="heading error")
+        ax.set_ylabel("heading error\nvs truth [deg]")
+        ax.legend(loc="upper left", fontsize=8, ncol=2)
+        time_axes.append(ax)
+        row += 2
+    for name, label in have_biases:
+        ax = fig.add_subplot(grid[row], sharex=ax_head)
+        row += 1
         vals, sig = data.biases[name]
         lo = [v - 3 * s for v, s in zip(vals, sig, strict=True)]
         hi = [v + 3 * s for v, s in zip(vals, sig, strict=True)]
@@ -245,19 +327,43 @@ def plot_log(
         time_axes.append(ax)
     if data.innovations:
         ax = fig.add_subplot(grid[rows - 1], sharex=ax_head)
+        clip = INNOVATION_CLIP
         for k, (source, (ts, vals, rej)) in enumerate(sorted(data.innovations.items())):
-            for rejected, marker, ms, label in (
-                (False, ".", 2.5, ""),
-                (True, "x", 5, " (rejected)"),
-            ):
-                pts = [(t, v) for t, v, r in zip(ts, vals, rej, strict=True) if r == rejected]
-                if pts or not rejected:
-                    xs, ys = zip(*pts, strict=True) if pts else ((), ())
-                    ax.plot(xs, ys, marker, ms=ms, color=f"C{k}", label=source + label)
+            t_arr, v_arr, r_arr = np.array(ts), np.array(vals), np.array(rej, dtype=bool)
+            inside = np.abs(v_arr) <= clip
+            ax.plot(
+                t_arr[inside & ~r_arr],
+                v_arr[inside & ~r_arr],
+                ".",
+                ms=2.5,
+                color=f"C{k}",
+                label=source,
+            )
+            if np.any(inside & r_arr):
+                ax.plot(
+                    t_arr[inside & r_arr],
+                    v_arr[inside & r_arr],
+                    "x",
+                    ms=5,
+                    color=f"C{k}",
+                    label=f"{source} (rejected)",
+                )
+            beyond = ~inside
+            if np.any(beyond):
+                edge = np.sign(v_arr[beyond]) * clip
+                ax.plot(
+                    t_arr[beyond],
+                    edge,
+                    "^",
+                    ms=4,
+                    color=f"C{k}",
+                    alpha=0.7,
+                    label=f"{source} beyond ±{clip:g} (on the edge)",
+                )
         ax.axhline(3, color="k", lw=0.6, ls=":")
         ax.axhline(-3, color="k", lw=0.6, ls=":")
-        ax.set_yscale("symlog", linthresh=3.0)  # linear within the +-3 sigma gate
-        ax.set_ylabel("innovation / √S\n(symlog beyond ±3)")
+        ax.set_ylim(-1.05 * clip, 1.05 * clip)
+        ax.set_ylabel("innovation / √S\n(dotted: ±3)")
         ax.legend(loc="upper right", fontsize=7, ncol=2, markerscale=2)
         time_axes.append(ax)
     end_t = est.t[-1]
