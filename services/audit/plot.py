@@ -4,7 +4,7 @@ Top: the trajectory in the navigation frame (the estimate, each baseline, the tr
 the log has it), its axes fitted to the estimate and the truth (a baseline that wanders
 off, like the accelerometer-only one, is clipped and says so), with the change-detection
 events numbered where the estimate was when they were detected and listed in the legend
-(no two labels overlap). Below it, over time (s from the first message): the heading
+(no two labels overlap). Below it, over time (s from the first estimate): the heading
 (estimate and truth, unwrapped); with a truth, the position (x, y) and heading error
 against it with the filter's own +-3 sigma; each sensor-error estimate (gyro and
 accelerometer biases, wheel scales, track correction) with its 3-sigma band (the filter's
@@ -107,9 +107,16 @@ def collect(log: McapLog, progress: ProgressFn | None = None) -> PlotData:
                 _take(data, topic, (log_time - t0) / 1e9, msg)
         except (ValueError, KeyError, TypeError, AttributeError) as exc:
             log.bad_message(topic, exc)
+    # times from the first estimate (a log's first messages, e.g. the daemon's start
+    # diagnostics, may be on another clock than a replayed recording's ticks)
+    shift = data.estimate.t[0] if data.estimate.t else 0.0
+    for track in (data.estimate, data.truth, *data.baselines.values()):
+        track.t[:] = [t - shift for t in track.t]
+    for ts, _values, _rejected in data.innovations.values():
+        ts[:] = [t - shift for t in ts]
     base = t0 or 0
     data.events = [
-        ((s - base) / 1e9, None if e is None else (e - base) / 1e9, label)
+        ((s - base) / 1e9 - shift, None if e is None else (e - base) / 1e9 - shift, label)
         for s, e, label in raw_events
     ]
     return data
@@ -181,6 +188,16 @@ def _errors_against_truth(data: PlotData) -> tuple[list[float], ...] | None:
         ):
             col.append(value)
     return cols if cols[0] else None
+
+
+def _fit_to_error(ax: Any, *errors: Any) -> None:
+    """y limits on the errors themselves: a 3-sigma band wider than them fills the panel
+    (the error is inside it) instead of shrinking them to a line."""
+    import numpy as np
+
+    peak = max(float(np.max(np.abs(e))) for e in errors)
+    if peak > 0.0:
+        ax.set_ylim(-1.3 * peak, 1.3 * peak)
 
 
 def _trajectory(ax: Any, data: PlotData, log: McapLog) -> None:
@@ -299,12 +316,14 @@ def plot_log(
         ax.plot(t, ex, color="C0", lw=1.0, label="x error")
         ax.plot(t, ey, color="C2", lw=1.0, label="y error")
         ax.set_ylabel("position error\nvs truth [m]")
+        _fit_to_error(ax, ex, ey)
         ax.legend(loc="upper left", fontsize=8, ncol=4)
         time_axes.append(ax)
         ax = fig.add_subplot(grid[row + 1], sharex=ax_head)
         ax.fill_between(t, -3 * sth, 3 * sth, color="C0", alpha=0.15, lw=0, label="±3σ")
         ax.plot(t, eth, color="C0", lw=1.0, label="heading error")
         ax.set_ylabel("heading error\nvs truth [deg]")
+        _fit_to_error(ax, eth)
         ax.legend(loc="upper left", fontsize=8, ncol=2)
         time_axes.append(ax)
         row += 2
@@ -372,7 +391,7 @@ def plot_log(
         for start, end, _label in data.events:
             ax.axvspan(start, end if end is not None else end_t, color="C3", alpha=0.08)
             ax.axvline(start, color="C3", lw=0.8)
-    time_axes[-1].set_xlabel("time [s] from the first message")
+    time_axes[-1].set_xlabel("time [s] from the first estimate")
     try:
         fig.savefig(out_path, dpi=110)
     except OSError as exc:
