@@ -23,9 +23,14 @@ PER_TICK_TOPICS = (
 
 
 def posd_env(**extra: str) -> dict[str, str]:
+    """The environment of a ``posd`` subprocess: none of the caller's ``POSD_*`` variables
+    or systemd's, and the live view off (its port, 8765, is one per machine: two daemons
+    of the suite, or a developer's own, would each warn of the other's), unless ``extra``
+    turns it on (tests/test_live.py)."""
     env = {k: v for k, v in os.environ.items() if not k.startswith("POSD_")}
     env.pop("NOTIFY_SOCKET", None)
     env.pop("WATCHDOG_USEC", None)
+    env["POSD_LIVE__ENABLED"] = "false"
     env.update(extra)
     return env
 

@@ -55,9 +55,7 @@ def _start(
     )
     cmd = [*POSD, "run", "--config", str(config), "--out", str(out), "--json"]
     cmd += [str(tmp_path / f"{name}.json"), *args]
-    env = posd_env()
-    if port is None:
-        env["POSD_LIVE__ENABLED"] = "false"
+    env = posd_env(POSD_LIVE__ENABLED="false" if port is None else "true")
     with (tmp_path / f"{name}.stderr").open("w") as stderr:
         return subprocess.Popen(
             cmd, cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=stderr, text=True
