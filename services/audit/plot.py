@@ -249,7 +249,7 @@ def _trajectory(ax: Any, data: PlotData, log: McapLog) -> None:
             color="C3",
             weight="bold",
         )
-    ax.set_aspect("equal", adjustable="datalim")
+    ax.set_aspect("equal", adjustable="box")  # the limits stay; the panel's box fits them
     ax.set_xlim(box[0], box[1])
     ax.set_ylim(box[2], box[3])
     ax.set_xlabel("x [m] (navigation frame)")
