@@ -14,6 +14,7 @@ and after a numerical failure the filter is restarted from its last good pose.
 
 from __future__ import annotations
 
+import difflib
 import math
 from dataclasses import dataclass
 from functools import cache
@@ -24,6 +25,7 @@ from pydantic import ValidationError
 
 from fusion.errors import FusionError, NumericalError
 from fusion.types import Pose2D, SensorFrame, VehicleGeometry
+from hal.config import sibling_fields
 
 
 class FusionConfigError(ValueError):
@@ -51,7 +53,13 @@ def validate_fusion_params(doc: dict[str, Any]) -> Any:
             shown = "" if isinstance(value, dict | list) else f" = {value!r}"
             msg = err["msg"]
             if err["type"] == "extra_forbidden":
-                msg = "unknown field (not in the schema; check the spelling)"
+                loc = tuple(err["loc"])
+                near = difflib.get_close_matches(str(loc[-1]), sibling_fields(model, loc), n=1)
+                msg = (
+                    f"unknown field; did you mean fusion.{near[0]}?"
+                    if near
+                    else "unknown field (not in the schema; check the spelling)"
+                )
             lines.append(f"{where}{shown}: {msg}")
         raise FusionConfigError("\n".join(lines)) from None
 

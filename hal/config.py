@@ -438,22 +438,32 @@ def _format_loc(root: str, loc: tuple[int | str, ...]) -> str:
     return path
 
 
-def _sibling_fields(model: type[BaseModel], loc: tuple[Any, ...]) -> list[str]:
-    """The field names of the (sub)model holding ``loc``'s last part; [] where the path
-    leaves plain models (a union, a list of a union)."""
-    current: Any = model
+def _models_in(annotation: Any) -> list[type[BaseModel]]:
+    """The pydantic models an annotation holds (through Optional, list, Annotated, unions)."""
+    if isinstance(annotation, type) and issubclass(annotation, BaseModel):
+        return [annotation]
+    return [m for arg in typing.get_args(annotation) for m in _models_in(arg)]
+
+
+def sibling_fields(model: type[BaseModel], loc: tuple[Any, ...]) -> list[str]:
+    """The field names of the (sub)model holding ``loc``'s last part, for "did you mean"
+    (a discriminated union is followed by its tag, e.g. ``channels, 0, 'counter'``); []
+    where the path cannot be followed."""
+    current = [model]
     for part in loc[:-1]:
         if isinstance(part, int):
             continue
-        field = getattr(current, "model_fields", {}).get(part)
-        if field is None:
+        tagged = [
+            m for m in current if getattr(m.model_fields.get("kind"), "default", None) == part
+        ]
+        if len(current) > 1 and tagged:
+            current = tagged
+            continue
+        fields = [m.model_fields[part] for m in current if part in m.model_fields]
+        if len(fields) != 1:
             return []
-        candidates = (field.annotation, *typing.get_args(field.annotation))
-        models = [a for a in candidates if isinstance(a, type) and issubclass(a, BaseModel)]
-        if len(models) != 1:
-            return []
-        current = models[0]
-    return list(getattr(current, "model_fields", {}))
+        current = _models_in(fields[0].annotation)
+    return list(current[0].model_fields) if len(current) == 1 else []
 
 
 def format_validation_error(
@@ -474,7 +484,7 @@ def format_validation_error(
         prefix = f"{source}: " if source else ""
         msg = err["msg"]
         if err["type"] == "extra_forbidden" and model is not None:
-            near = difflib.get_close_matches(str(loc[-1]), _sibling_fields(model, loc), n=1)
+            near = difflib.get_close_matches(str(loc[-1]), sibling_fields(model, loc), n=1)
             msg = f"unknown field; did you mean {near[0]}?" if near else "unknown field"
         lines.append(f"{prefix}{where}{shown}: {msg}")
     return "\n".join(lines)

@@ -24,6 +24,7 @@ the file, or the environment variable that set the field.
 from __future__ import annotations
 
 import copy
+import difflib
 import math
 import os
 import re
@@ -44,7 +45,7 @@ from pydantic import (
 )
 
 from fusion.types import VehicleGeometry
-from hal.config import HalConfig
+from hal.config import HalConfig, sibling_fields
 from services.emulators import EmulatorConfig
 from services.truth import TruthConfig
 
@@ -547,8 +548,6 @@ def valid_env_names(doc: Mapping[str, Any] | None = None) -> list[str]:
 
 
 def _unknown_variable(name: str, why: str, doc: Mapping[str, Any] | None) -> ConfigFileError:
-    import difflib
-
     candidates = valid_env_names(doc)
     nearest = difflib.get_close_matches(name.upper(), candidates, n=1, cutoff=0.0)
     hint = nearest[0] if nearest else candidates[0]
@@ -633,37 +632,15 @@ def _origin_of(path: str, env_paths: dict[str, str], source: str) -> str:
     return source
 
 
-def _nearest_field(loc: tuple[Any, ...], doc: Mapping[str, Any]) -> str | None:
-    """The known field nearest to the unknown one at ``loc`` among its siblings (dotted,
-    e.g. ``daq.duration_s`` for ``daq.duraton_s``), or None when none is close."""
-    import difflib
-
-    # pydantic's discriminated-union tag after a list index ("counter", "code") is no
-    # part of the name
-    path = [
-        p
-        for i, p in enumerate(loc[:-1])
-        if not (i and isinstance(loc[i - 1], int) and p in ("counter", "code"))
-    ]
-    parent = ENV_PREFIX + "__".join(str(part).upper() for part in path)
-    siblings = {
-        name[len(parent) + 2 :].lower(): name
-        for name in valid_env_names(doc)
-        if name.startswith(parent + "__") and "__" not in name[len(parent) + 2 :]
-    }
-    nearest = difflib.get_close_matches(str(loc[-1]).lower(), list(siblings), n=1, cutoff=0.6)
-    return _format_loc((*loc[:-1], nearest[0])) if nearest else None
-
-
 def format_errors(
     exc: ValidationError,
     *,
     source: str,
     env_paths: dict[str, str] | None = None,
-    doc: Mapping[str, Any] | None = None,
+    model: type[BaseModel] | None = None,
 ) -> str:
     """One line per problem: where it came from, the field, its value, what is wrong (an
-    unknown field with the nearest known one when ``doc`` is given)."""
+    unknown field with the nearest known one of ``model``, the validated one, when given)."""
     lines = []
     for err in exc.errors(include_url=False):
         where = _format_loc(tuple(err["loc"])) or "(top level)"
@@ -673,9 +650,11 @@ def format_errors(
         msg = err["msg"]
         if err["type"] == "extra_forbidden":
             msg = "unknown field (not in the schema; check the spelling)"
-            nearest = _nearest_field(tuple(err["loc"]), doc) if doc is not None else None
-            if nearest is not None:
-                msg = f"unknown field; did you mean {nearest}?"
+            loc = tuple(err["loc"])
+            siblings = sibling_fields(model, loc) if model is not None else []
+            nearest = difflib.get_close_matches(str(loc[-1]), siblings, n=1)
+            if nearest:
+                msg = f"unknown field; did you mean {_format_loc((*loc[:-1], nearest[0]))}?"
         lines.append(f"{origin}: {where}{shown}: {msg}")
     return "\n".join(lines)
 
@@ -716,7 +695,7 @@ def load_config(
         config = PosdConfig.model_validate(doc)
     except ValidationError as exc:
         raise ConfigFileError(
-            format_errors(exc, source=source, env_paths=env_paths, doc=doc)
+            format_errors(exc, source=source, env_paths=env_paths, model=PosdConfig)
         ) from None
     _validate_plugins(config, source)
     return config
