@@ -93,6 +93,8 @@ class LiveServer:
         self._reports: collections.deque[tuple[int, str]] = collections.deque(maxlen=100)
         self._tap: _SdkLogTap | None = None
         self._port = 0
+        self._subscribed_event = threading.Event()
+        """set once any client subscribed to any channel (:meth:`wait_for_subscriber`)"""
 
     @property
     def port(self) -> int:
@@ -187,6 +189,13 @@ class LiveServer:
             else:
                 self.add_channel(topic, encoder)
 
+    def wait_for_subscriber(self, timeout_s: float | None = None) -> bool:
+        """Block until a client has subscribed to a channel (at any time since
+        :meth:`start`); False when ``timeout_s`` passed first. ``posd replay --live
+        --wait-for-client`` starts its replay then, so that the client sees it from its
+        first tick."""
+        return self._subscribed_event.wait(timeout_s)
+
     def take_reports(self) -> list[tuple[int, str]]:
         """(logging level, text) of what happened since the last call: client
         connections, subscriptions, lagging clients."""
@@ -228,6 +237,8 @@ class LiveServer:
                 for t, ch in self._channels.items()
                 if ch is not None and ch.id() in self._subscribed
             }
+            if delta > 0:  # after _live: a publish once the waiter wakes reaches the client
+                self._subscribed_event.set()
 
     def _sdk_log(self, level: int, text: str) -> None:
         if _LAG_TEXT in text:

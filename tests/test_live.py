@@ -5,7 +5,8 @@ subprocess on a free port): it is advertised the MCAP file's channels with the s
 schemas, receives ``/estimate/pose`` soon after subscribing, with the very bytes the MCAP
 file holds; a client that subscribes to everything and stops reading changes nothing in
 the run (every tick, the same estimates as a run without a client) and is reported as
-lagging.
+lagging. ``posd replay --live`` serves a recorded log the same way, paced at
+``--speed``.
 """
 
 from __future__ import annotations
@@ -24,7 +25,7 @@ import pytest
 
 from daq import messages as m
 from services.config import LiveConfig
-from tests.daemon_helpers import POSD, ROOT, only_mcap, posd_env
+from tests.daemon_helpers import POSD, ROOT, only_mcap, posd_env, run_posd
 from tests.mcap_helpers import read_tolerant
 
 websockets = pytest.importorskip("websockets")
@@ -339,3 +340,77 @@ def test_only_subscribed_channels_are_served_in_process() -> None:
         assert live.stats.messages_published == 1
     finally:
         assert live.stop()
+
+
+def test_replay_live_serves_the_log_at_its_speed(tmp_path: Path) -> None:
+    """``posd replay --live``: a client subscribed to /estimate/pose gets every replayed
+    pose, byte for byte the recorded file's (the recorded config replays bit-identically),
+    at ``--speed`` times real time; every topic of the log is served with the MCAP
+    channel's schema."""
+    made = run_posd("run", "--offline", "--duration", "6", "--out", str(tmp_path / "log"))
+    assert made.returncode == 0, made.stderr
+    log = only_mcap(tmp_path / "log")
+    back = read_tolerant(log)
+    port, speed = _free_port(), 3.0
+    cmd = [*POSD, "replay", str(log), "--live", "--live-port", str(port), "--speed", str(speed)]
+    cmd += ["--wait-for-client", "--json", str(tmp_path / "replay.json")]
+    with (tmp_path / "replay.stderr").open("w") as stderr:
+        proc = subprocess.Popen(
+            cmd, cwd=ROOT, env=posd_env(), stdout=subprocess.DEVNULL, stderr=stderr, text=True
+        )
+    received: list[tuple[int, bytes, float]] = []
+
+    async def client() -> dict[str, dict[str, Any]]:
+        ws = await _connect(port)
+        try:
+            channels = await _advertised(ws, back.topics())
+            sub = {"id": 1, "channelId": channels["/estimate/pose"]["id"]}
+            await ws.send(json.dumps({"op": "subscribe", "subscriptions": [sub]}))
+            with contextlib.suppress(websockets.ConnectionClosed):
+                while True:  # until the replay ends and the server closes
+                    frame = await asyncio.wait_for(ws.recv(), 20)
+                    if isinstance(frame, bytes) and frame[0] == MESSAGE_DATA:
+                        sub_id, log_time, payload = _data(frame)
+                        assert sub_id == 1
+                        received.append((log_time, payload, time.monotonic()))
+            return channels
+        finally:
+            await ws.close()
+
+    try:
+        channels = asyncio.run(client())
+    finally:
+        assert proc.wait(60) == 0, (tmp_path / "replay.stderr").read_text()
+
+    recorded = [(msg.log_time, msg.data) for msg in back.by_topic("/estimate/pose")]
+    assert [(t, data) for t, data, _ in received] == recorded  # every pose, the file's bytes
+    pose = json.loads(received[-1][1])
+    assert pose["frame_id"] == "odom" and set(pose["pose"]) == {"position", "orientation"}
+    log_span = (recorded[-1][0] - recorded[0][0]) / 1e9
+    wall_span = received[-1][2] - received[0][2]
+    assert wall_span >= 0.95 * log_span / speed, (wall_span, log_span)  # paced, not rushed
+    for topic in back.topics():  # the same channels as the file, as posd run serves them
+        schema = back.schema_of(topic)
+        assert channels[topic]["schemaName"] == schema.name
+        assert channels[topic]["schema"] == schema.data.decode()
+    result = json.loads((tmp_path / "replay.json").read_text())
+    assert result["identical"] and result["live_clients"] == 1
+    assert result["live_url"] == f"ws://127.0.0.1:{port}" and result["live_speed"] == speed
+    assert result["live_messages"] == len(recorded)
+
+
+@pytest.mark.parametrize(
+    ("flags", "error"),
+    [
+        (["--speed", "2"], "--speed needs --live"),
+        (["--live", "--live-host", "robot.local"], "--live-host robot.local: expected an IP"),
+        (["--live", "--live-port", "65536"], "--live-port 65536: "),
+    ],
+)
+def test_replay_live_flags_are_checked(tmp_path: Path, flags: list[str], error: str) -> None:
+    made = run_posd("run", "--offline", "--duration", "0.5", "--out", str(tmp_path / "log"))
+    assert made.returncode == 0, made.stderr
+    done = run_posd("replay", str(only_mcap(tmp_path / "log")), *flags)
+    assert done.returncode == 2
+    assert done.stderr.startswith(f"posd replay: error: {error}"), done.stderr
+    assert len(done.stderr.splitlines()) == 1 and "Traceback" not in done.stderr

@@ -96,6 +96,84 @@ def _add_replay(sub: Any) -> None:
     p.add_argument("--out", metavar="NEW.mcap", help=out)
     p.add_argument("--progress", action="store_true", help=_PROGRESS_HELP)
     p.add_argument("--json", metavar="PATH", help="also write the comparison as JSON")
+    live = p.add_argument_group(
+        "live view",
+        "serve the replay on a Foxglove WebSocket server as posd run serves a run: the same "
+        "topics, schemas and bytes, each tick when its time comes",
+    )
+    live.add_argument("--live", action="store_true", help="serve the replay live")
+    live.add_argument(
+        "--speed",
+        metavar="FACTOR",
+        type=_speed,
+        help="with --live: log seconds per second (default 1: real time; 10: ten times "
+        "faster; a factor beyond the replay's own rate runs it as fast as it goes)",
+    )
+    live.add_argument(
+        "--live-host",
+        metavar="ADDRESS",
+        help="with --live: an IP address or 'localhost' (default 127.0.0.1; not the "
+        "recorded [live] table, which is the robot's)",
+    )
+    live.add_argument(
+        "--live-port", metavar="PORT", type=int, help="with --live: TCP port (default 8765; 0: any)"
+    )
+    live.add_argument(
+        "--wait-for-client",
+        action="store_true",
+        help="with --live: start the replay once a client has subscribed to a topic",
+    )
+
+
+def _speed(text: str) -> float:
+    import math
+
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not (value > 0 and math.isfinite(value)):
+        raise argparse.ArgumentTypeError(f"expected a factor > 0, got {text!r}")
+    return value
+
+
+def _live_options(args: argparse.Namespace) -> Any:
+    """``--live`` and its flags as :class:`services.audit.replay.LiveOptions` (None
+    without ``--live``; a live flag without it is a mistake)."""
+    from pydantic import ValidationError
+
+    from services.audit.replay import LiveOptions
+    from services.config import LiveConfig
+
+    flags = {
+        "--speed": args.speed,
+        "--live-host": args.live_host,
+        "--live-port": args.live_port,
+        "--wait-for-client": args.wait_for_client or None,
+    }
+    if not args.live:
+        given = [name for name, value in flags.items() if value is not None]
+        if given:
+            raise AuditError(f"{given[0]} needs --live")
+        return None
+    defaults = LiveConfig()
+    host = defaults.host if args.live_host is None else args.live_host
+    port = defaults.port if args.live_port is None else args.live_port
+    try:
+        checked = LiveConfig(host=host, port=port)
+    except ValidationError as exc:
+        error = exc.errors()[0]
+        flag = "--live-host" if error["loc"] and error["loc"][0] == "host" else "--live-port"
+        value = host if flag == "--live-host" else port
+        why = str(error["msg"]).removeprefix("Value error, ")
+        raise AuditError(f"{flag} {value}: {why}") from None
+    return LiveOptions(
+        host=checked.host,
+        port=checked.port,
+        speed=1.0 if args.speed is None else args.speed,
+        wait_for_client=args.wait_for_client,
+        backlog_messages=checked.backlog_messages,
+    )
 
 
 def _cmd_replay(args: argparse.Namespace) -> int:
@@ -108,6 +186,7 @@ def _cmd_replay(args: argparse.Namespace) -> int:
         out=args.out,
         progress=wanted(args.progress),
         continued=args.continued,
+        live=_live_options(args),
     )
     print(result.text())
     if args.json:

@@ -20,6 +20,12 @@ and the estimate stage tick by tick (:meth:`Pipeline.process_frame`; the baselin
 feed only ``/baseline/*/pose``, are not stepped); with one (``--out``), every tick goes
 through :meth:`Pipeline.process`, which builds every record the daemon writes.
 
+``--live`` (:class:`LiveOptions`) serves the replay as the daemon serves a run: the
+daemon's :class:`services.live.LiveServer` (Foxglove WebSocket), the log's topics with
+their MCAP schemas, every record of every tick (as with ``--out``: the pass-through
+topics too) encoded once for the file and the view, each tick published when its time
+comes at ``--speed`` times real time.
+
 What is compared: the replayed ``/estimate/state`` of every tick with the recorded one
 of the same ``tick``. Bit-identical means the replayed message's bytes
 (:func:`daq.messages.encode`, the codec the daemon writes with) equal the recorded
@@ -323,15 +329,14 @@ def recorded_snapshots(path: str | Path) -> Iterator[tuple[Tick, Snapshot]]:
 class _Replay:
     """The replay's loop: the recorded ticks through the pipeline (made at the first
     tick), the recorded states kept for the comparison, the recorded diagnostics noted
-    (and, with ``writer``, copied there with the pass-through topics).
+    (and, with ``writer``, the replayed log and/or the live view, copied there with the
+    pass-through topics).
 
     A recorded ``backend reopened`` diagnostic (``posd.hal``): the daemon forgot the
     counters' last travel when the device came back, so the replay resets them at the
     first tick at or after its (wall) time."""
 
-    def __init__(
-        self, log: McapLog, make: Any, wall: WallClock, writer: _ReplayWriter | None
-    ) -> None:
+    def __init__(self, log: McapLog, make: Any, wall: WallClock, writer: _Outputs | None) -> None:
         self.log = log
         self.make = make
         self.writer = writer
@@ -569,6 +574,77 @@ class _ReplayWriter:
         self._fh.close()
 
 
+@dataclass(frozen=True)
+class LiveOptions:
+    """``posd replay --live``: where to serve the replay and how fast.
+
+    host, port: the Foxglove WebSocket server's address (``--live-host``,
+        ``--live-port``; 0: any free port). Not the recorded ``[live]`` table: that one is
+        the robot's, and the replay runs on whatever machine holds the log.
+    speed: log seconds per wall-clock second (``--speed``; 1.0: real time). There is no
+        unpaced mode: a live view at the replay's own rate (tens of times real time)
+        would be over before a viewer saw it, and a client that cannot keep up loses
+        messages (the SDK drops the oldest of its outbox); a large factor runs the
+        replay as fast as it goes.
+    wait_for_client: start the replay only once a client has subscribed to a topic
+        (``--wait-for-client``), so that it sees it from the first tick.
+    """
+
+    host: str = "127.0.0.1"
+    port: int = 8765
+    speed: float = 1.0
+    wait_for_client: bool = False
+    backlog_messages: int = 1024
+
+
+class _LivePacer:
+    """Publishes each replayed tick's records to the live view when its time comes:
+    tick time ``t`` at ``wall0 + (t - t0) / speed`` (the first tick at once); a replay
+    slower than that publishes as soon as each tick is done (``behind_s``: how far
+    behind it fell at most)."""
+
+    def __init__(self, live: Any, speed: float) -> None:
+        self.live = live
+        self.speed = speed
+        self._t0: int | None = None
+        self._wall0 = 0.0
+        self.behind_s = 0.0
+
+    def publish(self, t_ns: int, records: list[tuple[str, int, bytes, int]]) -> None:
+        if self._t0 is None:
+            self._t0, self._wall0 = t_ns, time.monotonic()
+        delay = self._wall0 + (t_ns - self._t0) / 1e9 / self.speed - time.monotonic()
+        if delay > 0:
+            time.sleep(delay)
+        else:
+            self.behind_s = max(self.behind_s, -delay)
+        self.live.publish(records)
+
+
+class _Outputs:
+    """Where the replayed records go: the replayed log (``--out``) and/or the live view
+    (``--live``), each message encoded once for both (as the daemon's writer shares its
+    encoding with its live view)."""
+
+    def __init__(self, writer: _ReplayWriter | None, pacer: _LivePacer | None) -> None:
+        self.writer = writer
+        self.pacer = pacer
+        self._tick: list[tuple[str, int, bytes, int]] = []
+
+    def write(self, topic: str, log_time: int, message: Any) -> None:
+        data = message if type(message) is bytes else m.encode(message)
+        if self.writer is not None:
+            self.writer.write(topic, log_time, data)
+        if self.pacer is not None:
+            self._tick.append((topic, log_time, data, log_time))
+
+    def end_tick(self, t_ns: int) -> None:
+        """The tick at ``t_ns`` (monotonic) is complete: to the live view on time."""
+        if self.pacer is not None:
+            batch, self._tick = self._tick, []
+            self.pacer.publish(t_ns, batch)
+
+
 def default_out(log_path: Path) -> Path:
     out, k = log_path.with_name(f"{log_path.stem}-replay.mcap"), 2
     while out.exists():
@@ -617,6 +693,16 @@ class ReplayResult:
     """the log starts mid-run (a rotated file after the first): the filter state at its
     start was not recorded, so the replay starts afresh and cannot match"""
     messages_written: int = 0
+    live_url: str = ""
+    """``--live``: the Foxglove WebSocket server's address ("" without it)"""
+    live_speed: float = 0.0
+    live_clients: int = 0
+    live_messages: int = 0
+    """messages handed to the SDK for at least one subscribed client"""
+    live_lag_reports: int = 0
+    """the SDK's "outbox full" reports (services.live: a client lost messages)"""
+    live_behind_s: float = 0.0
+    """how far the replay fell behind its pace at most (it was slower than --speed)"""
 
     @property
     def identical(self) -> bool:
@@ -659,7 +745,7 @@ class ReplayResult:
             ),
             (not self.file_complete, "the log was not closed (crash?): replayed what it holds"),
             (
-                self.out is None,
+                self.out is None and not self.live_url,
                 "no output file: the baselines were not re-run (they feed only "
                 "/baseline/*/pose; --out writes them)",
             ),
@@ -698,6 +784,17 @@ class ReplayResult:
                 )
         if self.out:
             lines.append(f"  wrote         {self.out} ({self.messages_written} messages)")
+        if self.live_url:
+            behind = (
+                f"; fell up to {self.live_behind_s:.2f} s behind that pace"
+                if self.live_behind_s > 0.05
+                else ""
+            )
+            lines.append(
+                f"  live view     {self.live_url} at {self.live_speed:g}x real time{behind}: "
+                f"{self.live_clients} client(s), {self.live_messages} messages served, "
+                f"{self.live_lag_reports} lagging-client report(s)"
+            )
         return "\n".join(lines)
 
 
@@ -708,9 +805,13 @@ def replay_log(
     out: str | Path | None = None,
     progress: bool = False,
     continued: Sequence[str | Path] = (),
+    live: LiveOptions | None = None,
 ) -> ReplayResult:
     """Replay ``log_path`` (and ``continued``: the files a rotation continued it in, in
-    order); see the module docstring. Raises :class:`AuditError` for a user mistake."""
+    order); see the module docstring. With ``live``, every tick's records (all the topics
+    the daemon writes, as with ``--out``) are also served on a Foxglove WebSocket server
+    (:class:`services.live.LiveServer`, the daemon's) at ``live.speed`` times real time.
+    Raises :class:`AuditError` for a user mistake."""
     opened = time.perf_counter()  # the replay's time includes opening the files
     log = McapLog.open(log_path, full_pass=False)
     more = [McapLog.open(p, full_pass=False) for p in continued]
@@ -750,24 +851,40 @@ def replay_log(
             wall=wall,
             geometry=geometry,
             code_label=code_label,
-            records=RECORDS_ALL if out_path is not None else RECORDS_STATE,
+            records=RECORDS_ALL if out_path is not None or live is not None else RECORDS_STATE,
         )
 
-    writer = None if out_path is None else _ReplayWriter(out_path, log, config, source)
-    bar = ProgressBar(f"replay {log.path.name}") if progress else None
-    # copied into the replayed log only: not read without one
-    passthrough = tuple(t for t in PASS_THROUGH if t in log.topics() and writer is not None)
-    replay = _Replay(log, make_pipeline, wall, writer)
+    server = None if live is None else _start_live(live, log)
+    try:
+        writer = None if out_path is None else _ReplayWriter(out_path, log, config, source)
+    except BaseException:
+        if server is not None:
+            server.stop()
+        raise
+    pacer = None if server is None or live is None else _LivePacer(server, live.speed)
+    outputs = None if writer is None and pacer is None else _Outputs(writer, pacer)
+    # copied into the replayed log and the live view only: not read without them
+    passthrough = tuple(t for t in PASS_THROUGH if t in log.topics() and outputs is not None)
+    replay = _Replay(log, make_pipeline, wall, outputs)
     ticks = first_tick = 0
     first_t = last_t = None
     completed = False
+    bar = None
+    waited = 0.0
     try:
+        if server is not None and live is not None and live.wait_for_client:
+            waiting_line = f"posd replay: waiting for a client to subscribe on {server.url}"
+            print(waiting_line, file=sys.stderr)
+            waiting = time.perf_counter()
+            server.wait_for_subscriber()
+            waited = time.perf_counter() - waiting  # not the replay's time
+        bar = ProgressBar(f"replay {log.path.name}") if progress else None
         recorded_ticks = raw_ticks(logs, (STATE_TOPIC, DIAGNOSTICS, *passthrough), progress=bar)
         for index, t_ns, records in replay.steps(recorded_ticks):
             ticks += 1
             if ticks == 1:
                 first_t, first_tick = t_ns, index
-                if writer is not None:
+                if outputs is not None:
                     start = used_start[0]
                     wall_t = start.t_ns + wall.offset_ns
                     pose = m.pose_in_frame(wall_t, "odom", start.x_m, start.y_m, start.theta_rad)
@@ -776,15 +893,19 @@ def replay_log(
             for topic, log_time, message in records:
                 if topic == STATE_TOPIC:
                     message = replay.comparison.replayed(index, message)
-                if writer is not None:
-                    writer.write(topic, log_time, message)
+                if outputs is not None:
+                    outputs.write(topic, log_time, message)
+            if outputs is not None:
+                outputs.end_tick(t_ns)
         completed = True
     finally:
         if bar is not None:
             bar.finish(completed)
         if writer is not None:
             writer.close()
-    wall_seconds = time.perf_counter() - opened
+        if server is not None:
+            server.stop()
+    wall_seconds = time.perf_counter() - opened - waited
     span = 0.0 if first_t is None or last_t is None else (last_t - first_t) / 1e9
     span += recorded.daq.period_ns / 1e9 if ticks else 0.0
     return ReplayResult(
@@ -800,4 +921,41 @@ def replay_log(
         file_complete=all(x.report is not None and x.report.complete for x in logs),
         continuation=(START_TOPIC in log.topics() and recorded_start is None and first_tick > 0),
         messages_written=0 if writer is None else writer.messages,
+        **({} if server is None or live is None else _live_figures(server, live, pacer)),
     )
+
+
+def _start_live(live: LiveOptions, log: McapLog) -> Any:
+    """The daemon's live server, listening, with the log's topics advertised (a topic
+    the replay adds later is advertised when it first appears)."""
+    from services.live import LiveServer
+
+    server = LiveServer(live.host, live.port, backlog_messages=live.backlog_messages)
+    topics = []
+    for topic in sorted(log.topics()):
+        encoder = encoder_for_topic(topic)
+        if encoder is not None:
+            topics.append((topic, encoder))
+    try:
+        server.start(topics)
+    except (RuntimeError, OSError) as exc:
+        server.stop()
+        detail = " ".join(str(exc).split()) or type(exc).__name__
+        raise OutputError(f"--live: cannot listen on {live.host}:{live.port}: {detail}") from None
+    print(
+        f"posd replay: live view on {server.url} (Foxglove WebSocket), {live.speed:g}x real time",
+        file=sys.stderr,
+    )
+    return server
+
+
+def _live_figures(server: Any, live: LiveOptions, pacer: _LivePacer | None) -> dict[str, Any]:
+    stats = server.stats
+    return {
+        "live_url": server.url,
+        "live_speed": live.speed,
+        "live_clients": stats.clients_seen,
+        "live_messages": stats.messages_published,
+        "live_lag_reports": stats.lag_reports,
+        "live_behind_s": 0.0 if pacer is None else pacer.behind_s,
+    }
