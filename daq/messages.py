@@ -217,6 +217,14 @@ class TimingMessage(TypedDict):
     process_ns: Annotated[int, _doc("prefilter + fusion + message build time, ns")]
     queue_depth: Annotated[int, _doc("batches waiting for the MCAP writer thread")]
     dropped_total: Annotated[int, _doc("messages dropped because the queue was full")]
+    live_lag_reports: Annotated[
+        int,
+        _doc(
+            "live view: foxglove-sdk's 'outbox for client ... full' reports so far, each at "
+            "least one message a slow client lost (the SDK counts no messages and logs at most "
+            "one report per 30 s)"
+        ),
+    ]
 
 
 POSD_MESSAGES: tuple[Any, ...] = (

@@ -120,6 +120,8 @@ class TickTiming:
     hal_read_ns: int = 0
     queue_depth: int = 0
     dropped_total: int = 0
+    live_lag_reports: int = 0
+    """services.live.LiveStats.lag_reports: the live view's slow-client reports so far"""
 
 
 _TOPIC_SCHEMAS = (  # (topic or prefix + "*", schema name); first match wins
@@ -748,6 +750,7 @@ def timing_message(tick: Tick, timing: TickTiming, process_ns: int) -> m.TimingM
         "process_ns": process_ns,
         "queue_depth": timing.queue_depth,
         "dropped_total": timing.dropped_total,
+        "live_lag_reports": timing.live_lag_reports,
     }
 
 

@@ -800,6 +800,7 @@ class Daemon:
         overruns = 0
         pending_records: list[tuple[str, int, Any]] = []
         histogram = self.histogram
+        live_stats = None if self.live is None else self.live.stats
         while not self._stop_requested:
             if n_ticks is not None and ticker.next_index >= n_ticks:
                 self.request_stop(STOPPED_BY_DURATION)
@@ -824,6 +825,7 @@ class Daemon:
                 hal_read_ns=read_ns,
                 queue_depth=sink.depth,
                 dropped_total=sink.queue_stats.messages_dropped,
+                live_lag_reports=0 if live_stats is None else live_stats.lag_reports,
             )
             if pipeline is None:
                 # no data yet (backend not open): keep the timing record and diagnostics

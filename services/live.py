@@ -8,10 +8,26 @@ the SDK. Nothing runs on the sampling path.
 
 Publishing never blocks: the SDK queues each client's messages in its own bounded outbox
 (``live.backlog_messages``) and, when a client stops reading, drops that client's oldest
-messages (other clients and the daemon go on). The SDK does not count the messages it
-drops; it logs "outbox for client ... full" (at most every 30 s). :class:`LiveServer`
-counts those reports (``stats.lag_reports``, each one at least one message lost) and
-turns them, and client connections, into ``/diagnostics`` lines (:meth:`take_reports`).
+messages (other clients and the daemon go on). :class:`LiveServer` counts what the SDK
+lets it see of those losses and no more:
+
+What foxglove-sdk 0.30.3 (the newest on PyPI when this was written) offers for a slow
+client, from its Python API (``foxglove.start_server``, ``foxglove.websocket``'s
+``ServerListener`` and ``WebSocketServer``, their ``.pyi`` stubs) and its Rust source
+(``websocket/connected_client/send_lossy.rs``): the one setting is ``start_server(...,
+message_backlog_size=N)``, the per-client outbox (its control-plane queue has the same
+size and a client that fills it is disconnected). There is no drop counter, no callback
+(``ServerListener`` has ``on_subscribe``, ``on_unsubscribe``, client advertise/publish,
+parameters, services, connection graph and playback control, nothing about delivery),
+and no per-client statistics: ``send_lossy`` knows how many messages it dropped
+(``SentLossy(dropped)``) but discards the number, and logs ``outbox for client ADDR
+full`` through ``tracing`` at INFO, throttled by one process-wide 30 s throttler (one
+line per 30 s whatever the number of clients and messages). So posd counts those lines
+(``stats.lag_reports``; ``/daq/timing.live_lag_reports`` of every tick, the summary's
+``live_lag_reports``): each is at least one message a client lost, the number of
+messages is not known and is not estimated. They, and client connections, also become
+``/diagnostics`` lines (:meth:`take_reports`).
+
 Only channels with a subscriber are logged to, so with no client the live view costs one
 dictionary look-up per message.
 """
@@ -41,7 +57,8 @@ class LiveStats:
     messages_published: int = 0
     """messages handed to the SDK for at least one subscribed client"""
     lag_reports: int = 0
-    """the SDK's "outbox full" reports: a client fell behind and lost its oldest messages"""
+    """the SDK's "outbox full" reports: a client fell behind and lost its oldest messages
+    (at least one message each; at most one report per 30 s, see the module docstring)"""
     clients_seen: int = 0
     subscriptions: int = 0
     """subscriptions open now (over all clients)"""

@@ -240,6 +240,11 @@ def test_stalled_client_costs_no_tick(tmp_path: Path) -> None:
     b = read_tolerant(only_mcap(tmp_path / "base"))
     assert a.complete and b.complete
     assert len(a.by_topic("/daq/timing")) == len(b.by_topic("/daq/timing")) == 4000
+    # the reports counted in /daq/timing as they came (the SDK counts no messages)
+    lag_counts = [t["live_lag_reports"] for t in a.decoded("/daq/timing")]
+    assert lag_counts[0] == 0 and lag_counts == sorted(lag_counts)
+    assert 1 <= lag_counts[-1] <= stalled["live_lag_reports"]
+    assert {t["live_lag_reports"] for t in b.decoded("/daq/timing")} == {0}
 
     def states(back: Any) -> list[dict[str, Any]]:  # t_ns: the run's own monotonic clock
         return [
