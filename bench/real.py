@@ -59,7 +59,9 @@ JSON (``--json PATH``; written even when drives fail)::
                             "heading_deg": float, "truth_heading_deg": float | null,
                             "error_deg": float | null, "truth_row": int | null},
           "truth": {"file": str, "format": str, "heading_source": str,
-                    "has_heading": bool, "path_length_m": float},
+                    "has_heading": bool, "path_length_m": float,  # the % denominator
+                    "polyline_length_m": float, "path_min_step_m": float,
+                    "path_convention": str | null},       # [path], PathSpec
           "overlap": {"run_s": float, "scored_s": float, "truth_starts_late_s": float,
                       "truth_ends_early_s": float, "note": str | null},
           "estimators": {               # "error_model" first, then each baseline
@@ -186,6 +188,41 @@ class ReferenceSpec(_Strict):
     figures: list[ReferenceFigure] = Field(min_length=1)
 
 
+class PathSpec(_Strict):
+    """``[path]``: how the truth's path length (the denominator of every end error in %)
+    is measured. The truth's polyline summed step by step counts a noisy fix's scatter as
+    travel: a robot standing still under GPS fixes that scatter by 0.3 m "travels" a metre
+    every few fixes, and a 395 s Husky drive of about 360 m has a fix polyline of 395 m, so
+    every % would be 10 % too small. ``min_step_m``: the polyline is walked from its first
+    sample, a sample counting only once it lies at least this far from the last counted
+    one (and the last sample always); 0 (the default) is the plain polyline, right for a
+    smooth truth (an INS/GNSS fusion such as comma2k19's, where 0.5-10 m all give the
+    same length). A step beyond the fixes' scatter (for fixes that scatter by sigma per
+    axis, two of a robot at rest lie more than 4.3 sigma apart with 1 % probability) and
+    well below the track's radius of curvature drops the scatter and keeps the turns."""
+
+    min_step_m: float = Field(
+        0.0, ge=0.0, le=100.0, allow_inf_nan=False, description="m; at most 100 m"
+    )
+    convention: str = Field(min_length=1, description="why this step, for the report")
+
+
+def truth_path_length_m(track: Track, min_step_m: float = 0.0) -> float:
+    """The truth's path length (m): its polyline over steps of at least ``min_step_m``
+    (:class:`PathSpec`); 0 is :func:`bench.trajectory_metrics.path_length_m`."""
+    if min_step_m <= 0.0 or len(track.t_ns) < 2:
+        return path_length_m(track)
+    x, y = track.x_m, track.y_m
+    total = 0.0
+    last_x, last_y = float(x[0]), float(y[0])
+    for i in range(1, len(x)):
+        step = math.hypot(float(x[i]) - last_x, float(y[i]) - last_y)
+        if step >= min_step_m or i == len(x) - 1:
+            total += step
+            last_x, last_y = float(x[i]), float(y[i])
+    return total
+
+
 class DriveSpec(_Strict):
     """A ``drive.toml`` (see the module doc and bench/drives/*/drive.toml)."""
 
@@ -201,6 +238,7 @@ class DriveSpec(_Strict):
     start_heading: StartHeadingSpec
     run: RunSpec
     targets: TargetsSpec
+    path: PathSpec | None = None
     reference: ReferenceSpec | None = None
 
 
@@ -602,6 +640,12 @@ def score_run(
         else "; ".join(notes) + f": scored over the overlap, {scored_s:.1f} s of {run_s:.1f} s",
     }
     final_state = _state_at(run.states, scored_to)
+    scored = (truth.t_ns >= scored_from) & (truth.t_ns <= scored_to)
+    scored_truth = Track(
+        truth.t_ns[scored], truth.x_m[scored], truth.y_m[scored], truth.theta_rad[scored]
+    )
+    min_step_m = 0.0 if spec.path is None else spec.path.min_step_m
+    path_m = truth_path_length_m(scored_truth, min_step_m)
     estimators: dict[str, Any] = {}
     for name in ("error_model", *BASELINE_ORDER, *sorted(set(run.poses) - set(BASELINE_ORDER))):
         poses = run.poses.get(name)
@@ -614,7 +658,7 @@ def score_run(
         is_model = name == "error_model"
         estimators[name] = {
             "end_error_m": metrics.end_error_m,
-            "end_error_pct": metrics.end_error_pct,
+            "end_error_pct": 100.0 * metrics.end_error_m / path_m if path_m > 0 else math.inf,
             "heading_error_deg": metrics.heading_error_deg if has_heading else None,
             "ate_rms_m": metrics.ate_rms_m,
             "final_sigma": state_sigma(final_state) if is_model else None,
@@ -640,14 +684,10 @@ def score_run(
             "file": str(track.path),
             "heading_source": track.heading_source,
             "has_heading": has_heading,
-            "path_length_m": path_length_m(
-                Track(
-                    truth.t_ns[(truth.t_ns >= scored_from) & (truth.t_ns <= scored_to)],
-                    truth.x_m[(truth.t_ns >= scored_from) & (truth.t_ns <= scored_to)],
-                    truth.y_m[(truth.t_ns >= scored_from) & (truth.t_ns <= scored_to)],
-                    truth.theta_rad[(truth.t_ns >= scored_from) & (truth.t_ns <= scored_to)],
-                )
-            ),
+            "path_length_m": path_m,
+            "polyline_length_m": path_length_m(scored_truth),
+            "path_min_step_m": min_step_m,
+            "path_convention": None if spec.path is None else spec.path.convention,
         },
         "overlap": overlap,
         "estimators": estimators,
@@ -825,6 +865,12 @@ def print_report(report: dict[str, Any], out: Any = None) -> None:
         )
         if drive["overlap"]["note"]:
             say(f"  {drive['overlap']['note']}")
+        if drive["truth"].get("path_convention"):
+            say(
+                f"  path: {drive['truth']['path_length_m']:.1f} m over steps of at least "
+                f"{drive['truth']['path_min_step_m']:g} m (the fix polyline: "
+                f"{drive['truth']['polyline_length_m']:.1f} m): {drive['truth']['path_convention']}"
+            )
         start = drive["start_heading"]
         say(
             f"  start: {start['rule']} ({start['convention']}); heading "

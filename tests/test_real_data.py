@@ -91,6 +91,30 @@ def test_shipped_drives_are_valid() -> None:
     husky = real.load_drive(real.DRIVES_DIR / "husky-rl-test1")
     assert husky.start_heading.rule == "track_chord" and husky.reference is not None
     assert [f.end_error_pct for f in husky.reference.figures][:3] == [4.9, 2.4, 1.8]
+    # the GPS fixes' scatter is not travel: the % is of the path over >= 1.3 m steps
+    assert husky.path is not None and husky.path.min_step_m == pytest.approx(1.3)
+    assert real.load_drive(real.DRIVES_DIR / "comma2k19").path is None  # a smooth truth
+
+
+def test_truth_path_length_leaves_out_the_scatter_of_the_fixes() -> None:
+    """A robot standing 60 s under fixes that scatter by 0.3 m, then driving 100 m
+    straight: the polyline counts the scatter as ~100 m of travel; the path over steps of
+    at least 4.3 sigma (two fixes of a robot at rest lie that far apart with 1 %
+    probability) leaves the rest's scatter out."""
+    rng = np.random.default_rng(5)
+    n_rest, n_drive = 150, 250  # 2.5 Hz: 60 s at rest, 100 s at 1 m/s
+    x = np.concatenate([np.zeros(n_rest), np.linspace(0.0, 100.0, n_drive)])
+    x = x + rng.normal(0.0, 0.3, x.size)
+    y = rng.normal(0.0, 0.3, x.size)
+    t = [0.4 * i for i in range(x.size)]
+    track = _track(t, list(x), list(y), [0.0] * x.size)
+    assert path_length_m(track) > 150.0  # the scatter counted as travel
+    assert real.truth_path_length_m(track, 0.0) == pytest.approx(path_length_m(track))
+    # white noise on every fix is the worst case (a receiver's is correlated): what is
+    # left is the noise along the counted steps, under 10 % of them
+    assert 100.0 <= real.truth_path_length_m(track, 1.3) <= 110.0
+    smooth = _track([0.0, 1.0, 2.0, 3.0], [0.0, 0.5, 1.0, 10.0], [0.0] * 4, [0.0] * 4)
+    assert real.truth_path_length_m(smooth, 0.9) == pytest.approx(10.0)  # the last counts
 
 
 @pytest.mark.parametrize(
