@@ -233,7 +233,11 @@ def run(
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m bench.daemon", description=__doc__)
+    parser = argparse.ArgumentParser(
+        prog="python -m bench.daemon",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     parser.add_argument("--seconds", type=float, default=60.0)
     parser.add_argument("--config", default=None, help="config (default: built-in virtual)")
     parser.add_argument("--json", metavar="PATH", default=None)

@@ -20,14 +20,33 @@ Times: every pose of a run is on the daemon's tick clock (``t_ns`` fields; the M
 log times less the recorded wall-monotonic offset); ``/truth/pose`` is the truth at each
 tick's log time, stamped with the tick, so a run is scored against it whatever the
 backend's clock.
+
+As a command, that check on a log (or on a run it makes first):
+
+    python -m bench.real_daemon LOG.mcap [--json PATH]
+    python -m bench.real_daemon --config FILE --duration S [--env NAME=VALUE ...]
+                                [--keep DIR] [--json PATH]
+
+reads the MCAP back, prints its ticks, start pose and each estimator's final pose, and
+steps fresh estimators through the ``/sensor/*`` values it holds from its
+``/estimate/start`` (the geometry: the recorded ``[vehicle]``, else the recorded
+backend's nominal one, as ``posd replay``): exit status 0 when every estimator's poses
+and the error model's final sensor errors come out the same (within 1e-9 m and rad, at
+the same times), 1 when not, 2 for a file or config that cannot be read. With
+``--config`` the daemon runs offline (as ``posd run --offline``) on the config first,
+with only the ``--env`` ``POSD_*`` variables, into a temporary directory (``--keep
+DIR``: there instead).
 """
 
 from __future__ import annotations
 
+import argparse
+import contextlib
 import json
 import math
 import re
 import struct
+import sys
 import tempfile
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
@@ -104,9 +123,10 @@ def run_daemon(
 
     ``environ``: the ``POSD_*`` variables of the run (the drive's, e.g. the ones that make
     a log replay lockstep); the caller's own environment is not used, so the run is the
-    config's. ``offline``: ticks back to back (``--offline``); False: the real-time
-    ticker. Raises :class:`services.config.ConfigFileError` for a bad config and
-    :class:`DaemonRunError` when the run wrote no single MCAP file."""
+    config's, with the live view off unless ``environ`` sets ``POSD_LIVE__ENABLED``.
+    ``offline``: ticks back to back (``--offline``); False: the real-time ticker. Raises
+    :class:`services.config.ConfigFileError` for a bad config and :class:`DaemonRunError`
+    when the run wrote no single MCAP file."""
     import io
     import logging
 
@@ -115,6 +135,9 @@ def run_daemon(
     from services.sd_notify import Notifier
 
     environment = dict(environ or {})
+    # no live view unless asked for: a bench run serves no one, and port 8765 is one per
+    # machine (a daemon running beside it would get a "cannot listen" warning)
+    environment.setdefault("POSD_LIVE__ENABLED", "false")
     cfg = load_config(
         config,
         environ=environment,
@@ -375,3 +398,137 @@ def max_pose_difference(a: Sequence[Pose2D], b: Sequence[Pose2D]) -> dict[str, f
 
 def temporary_out_dir() -> tempfile.TemporaryDirectory[str]:
     return tempfile.TemporaryDirectory(prefix="posd-real-")
+
+
+# -- the command ---------------------------------------------------------------------------
+
+SAME_WITHIN = 1e-9
+"""m and rad: the replayed estimators' poses against the MCAP's"""
+
+
+def check_log(path: str | Path) -> dict[str, Any]:
+    """The command's check of one MCAP (see the module docstring); raises
+    :class:`DaemonRunError` or ``services.audit.errors.AuditError``."""
+    from services.audit.mcap_read import McapLog
+    from services.audit.replay import recorded_config, replay_geometry
+
+    run = read_run(path)
+    if run.start is None:
+        raise DaemonRunError(f"{path}: no /estimate/start (a rotated file after the first?)")
+    recorded = recorded_config(McapLog.open(path, full_pass=False))
+    geometry = replay_geometry(recorded, recorded)
+    poses, errors = replay_estimators(
+        frames_from_sensors(run), run.start, geometry, run.config.get("fusion") or {}
+    )
+    estimators: dict[str, Any] = {}
+    for name, replayed in poses.items():
+        diff = max_pose_difference(replayed, run.poses.get(name, []))
+        last = run.poses[name][-1] if run.poses.get(name) else None
+        estimators[name] = {
+            **diff,
+            "final": None if last is None else [last.x_m, last.y_m, last.theta_rad],
+            "same": bool(
+                diff.get("same_t")
+                and diff["position_m"] <= SAME_WITHIN
+                and diff["heading_rad"] <= SAME_WITHIN
+            ),
+        }
+    return {
+        "path": str(path),
+        "complete": run.complete,
+        "ticks": len(run.tick_t_ns),
+        "start": [run.start.x_m, run.start.y_m, run.start.theta_rad],
+        "estimators": estimators,
+        "sensor_errors": run.sensor_errors,
+        "sensor_errors_same": errors == run.sensor_errors,
+        "same": errors == run.sensor_errors and all(e["same"] for e in estimators.values()),
+    }
+
+
+def _text(check: dict[str, Any]) -> str:
+    x, y, theta = check["start"]
+    lines = [
+        f"{check['path']}{'' if check['complete'] else ' (not closed: read to its end)'}",
+        f"  ticks          {check['ticks']} fused, started at ({x:.3f}, {y:.3f}) m, "
+        f"{theta:.4f} rad",
+        f"  {'estimator':<18} {'final x, y (m), heading (rad)':<32} replayed from /sensor/*",
+    ]
+    for name, e in check["estimators"].items():
+        final = "-" if e["final"] is None else "({:.3f}, {:.3f}), {:.4f}".format(*e["final"])
+        verdict = (
+            "same"
+            if e["same"]
+            else f"differs: {e['position_m']:.3g} m, {e['heading_rad']:.3g} rad "
+            f"over {int(e['n'])} poses"
+        )
+        lines.append(f"  {name:<18} {final:<32} {verdict}")
+    same = "same" if check["sensor_errors_same"] else "differ"
+    lines.append(f"  sensor errors  {len(check['sensor_errors'])} final estimates: {same}")
+    verdict = "holds" if check["same"] else "does NOT hold"
+    lines.append(f"  the MCAP {verdict} everything its estimates came from")
+    return "\n".join(lines)
+
+
+def _parser() -> argparse.ArgumentParser:
+    head, _, body = (__doc__ or "").partition("\n")
+    p = argparse.ArgumentParser(
+        prog="python -m bench.real_daemon",
+        description=head + "\n" + body,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument("log", metavar="LOG.mcap", nargs="?", help="a posd MCAP log to check")
+    p.add_argument("--config", metavar="FILE", help="run the daemon offline on FILE first")
+    p.add_argument("--duration", metavar="S", type=float, help="with --config: seconds")
+    p.add_argument(
+        "--env",
+        metavar="NAME=VALUE",
+        action="append",
+        default=[],
+        help="with --config: a POSD_* variable of the run (repeatable)",
+    )
+    p.add_argument("--keep", metavar="DIR", help="with --config: write the MCAP here")
+    p.add_argument("--json", metavar="PATH", help="also write the check as JSON")
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    from services.audit.errors import AuditError
+    from services.config import ConfigFileError
+
+    parser = _parser()
+    args = parser.parse_args(argv)
+    if (args.log is None) == (args.config is None):
+        parser.error("give LOG.mcap or --config FILE --duration S")
+    if args.config is not None and (args.duration is None or not args.duration > 0):
+        parser.error("--config needs --duration S (seconds > 0)")
+    environ: dict[str, str] = {}
+    for item in args.env:
+        name, sep, value = item.partition("=")
+        if not sep or not name.startswith("POSD_"):
+            parser.error(f"--env {item!r}: expected POSD_NAME=VALUE")
+        environ[name] = value
+    try:
+        if args.config is None:
+            check = check_log(args.log)
+        else:
+            with contextlib.ExitStack() as stack:
+                out = args.keep or stack.enter_context(temporary_out_dir())
+                _summary, path = run_daemon(
+                    out, config=args.config, duration_s=args.duration, environ=environ
+                )
+                check = check_log(path)
+                if args.keep is None:
+                    check["path"] = f"{path.name} (a run of {args.config}, not kept)"
+    except (DaemonRunError, AuditError, ConfigFileError) as exc:
+        first = (str(exc).splitlines() or [type(exc).__name__])[0]
+        print(f"bench.real_daemon: error: {first}", file=sys.stderr)
+        return 2
+    with contextlib.suppress(BrokenPipeError):  # e.g. `| head`
+        print(_text(check))
+    if args.json:
+        Path(args.json).write_text(json.dumps(check, indent=2) + "\n")
+    return 0 if check["same"] else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
