@@ -2,6 +2,7 @@
 injected at random.
 
     python -m bench.soak --minutes N --json PATH [--seed S] [--keep DIR] [--no-disk-faults]
+        [--tracemalloc DIR]
 
 Runs ``posd run`` as its own process (exactly what systemd starts), with a real AF_UNIX
 datagram socket standing in for systemd (``NOTIFY_SOCKET``, ``WATCHDOG_USEC`` = 2 s as in
@@ -33,6 +34,14 @@ reports what it measured:
   recorded missed slot, except the ticks that fell into disk-full windows (counted by the
   daemon as lost); ticks unaccounted for outside those windows must be 0;
 - faults reported in ``/diagnostics`` by kind.
+
+``--tracemalloc DIR`` runs the daemon under :mod:`bench.memtrace` (tracemalloc from one
+minute in, ``--trace-frames`` frames, a snapshot every minute into ``DIR``, with RSS, the
+traced total and glibc's heap figures; ``--trace-frames 0``: the figures only) and adds
+``tracemalloc``: the growth from the first snapshot (one minute in) to the last,
+the tracebacks that grew most, and RSS against the traced total (growth outside Python's
+allocations). Snapshots hold the GIL: a traced soak's timing figures are not the
+daemon's.
 """
 
 from __future__ import annotations
@@ -242,7 +251,14 @@ def check_files(out_dir: Path) -> dict[str, Any]:
 
 
 def run(
-    minutes: float, *, seed: int, keep: str | None, disk_faults: bool, out: Any = sys.stdout
+    minutes: float,
+    *,
+    seed: int,
+    keep: str | None,
+    disk_faults: bool,
+    out: Any = sys.stdout,
+    trace_dir: str | None = None,
+    trace_frames: int = 10,
 ) -> dict[str, Any]:
     seconds = minutes * 60.0
     rng = random.Random(seed)
@@ -258,7 +274,11 @@ def run(
         notify = Notifications(work / "notify.sock")
         env = {k: v for k, v in os.environ.items() if not k.startswith("POSD_")}
         env.update(NOTIFY_SOCKET=str(work / "notify.sock"), WATCHDOG_USEC=str(WATCHDOG_USEC))
-        cmd = [sys.executable, "-m", "services.cli", "run", "--config", str(config)]
+        cmd = [sys.executable, "-m", "services.cli"]
+        if trace_dir is not None:
+            cmd = [sys.executable, "-m", "bench.memtrace", "--out", trace_dir]
+            cmd += ["--frames", str(trace_frames), "--start-after", "60", "--"]
+        cmd += ["run", "--config", str(config)]
         cmd += ["--json", str(summary_path)]
         stderr_path = work / "stderr.txt"
         with stderr_path.open("w") as stderr:
@@ -357,6 +377,10 @@ def run(
         "tracebacks_on_stderr": err_text.count("Traceback"),
         "stderr_tail": err_text.splitlines()[-5:],
     }
+    if trace_dir is not None:
+        from bench.memtrace import compare
+
+        result["tracemalloc"] = compare(Path(trace_dir))
     unaccounted = files.pop("slots_unaccounted")
     # a window [a, b] s after READY (the first fused tick, slot ~0) may cost the slots
     # from the last flush before it (<= 0.5 s) to the first flush of the retry after it
@@ -378,14 +402,19 @@ def run(
     return result
 
 
+def _ms(value: float | None) -> str:
+    """A lateness figure, or n/a when the daemon left no summary."""
+    return "n/a" if value is None else f"{value:.3f} ms"
+
+
 def _print(r: dict[str, Any], out: Any) -> None:
     f = r["files"]
     lines = [
         f"soak: {r['minutes']:g} min, seed {r['seed']}, exit status {r['exit_status']}",
         f"  ticks            {r['ticks']}, missed {r['missed_ticks']}, late {r['late_ticks']}, "
         f"overruns {r['overruns']}",
-        f"  lateness         p50 {r['lateness_p50_ms']:.3f} ms, p99 {r['lateness_p99_ms']:.3f} ms, "
-        f"max {r['lateness_max_ms']:.3f} ms",
+        f"  lateness         p50 {_ms(r['lateness_p50_ms'])}, p99 {_ms(r['lateness_p99_ms'])}, "
+        f"max {_ms(r['lateness_max_ms'])}",
         f"  CPU              {r['cpu_percent']:.1f} % of one core",
         f"  RSS              {r['rss_mib_at_ready']:.1f} MiB at READY, "
         f"{r['rss_mib_after_1_min']:.1f} after 1 min, {r['rss_mib_at_end']:.1f} at end "
@@ -409,6 +438,21 @@ def _print(r: dict[str, Any], out: Any) -> None:
         f"  verdict          integrity {'OK' if r['integrity_ok'] else 'FAILED'}, memory "
         + ("OK" if r["rss_growth_mib"] <= r["rss_growth_target_mib"] else "OVER TARGET"),
     ]
+    trace = r.get("tracemalloc")
+    if trace:
+        lines.append(
+            f"  tracemalloc      snapshots {trace['from_snapshot']}..{trace['to_snapshot']} "
+            f"({trace['from_t_s']}-{trace['to_t_s']} s): RSS {trace['rss_growth_mib']:+.3f} MiB, "
+            f"traced {trace['traced_growth_mib']:+.3f} MiB, malloc in use "
+            f"{trace['malloc_in_use_growth_mib']}, free held {trace['malloc_free_held_growth_mib']}"
+            f", mmapped {trace['malloc_mmapped_growth_mib']} MiB"
+        )
+        for st in trace["top"][:8]:
+            own = [f for f in st["frames"][2:] if "/site-packages/" not in f][:2]
+            lines.append(
+                f"    {st['kib']:+9.1f} KiB {st['count_diff']:+7d} blocks  "
+                + " <- ".join(st["frames"][:2] + (["...", *own] if own else []))
+            )
     print("\n".join(lines), file=out, flush=True)
 
 
@@ -423,8 +467,28 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--keep", metavar="DIR", default=None, help="keep the MCAP files here")
     parser.add_argument("--no-disk-faults", action="store_true", help="sensor faults only")
+    parser.add_argument(
+        "--tracemalloc",
+        metavar="DIR",
+        default=None,
+        help="run the daemon under tracemalloc, a snapshot a minute into DIR (bench.memtrace)",
+    )
+    parser.add_argument(
+        "--trace-frames",
+        type=int,
+        default=10,
+        metavar="N",
+        help="with --tracemalloc: frames per traceback (0: RSS and heap figures only)",
+    )
     args = parser.parse_args(argv)
-    result = run(args.minutes, seed=args.seed, keep=args.keep, disk_faults=not args.no_disk_faults)
+    result = run(
+        args.minutes,
+        seed=args.seed,
+        keep=args.keep,
+        disk_faults=not args.no_disk_faults,
+        trace_dir=args.tracemalloc,
+        trace_frames=args.trace_frames,
+    )
     if args.json:
         Path(args.json).write_text(json.dumps(result, indent=2) + "\n")
     return 0 if result["integrity_ok"] else 1

@@ -48,6 +48,7 @@ FusionOutput) using :func:`fusion.kalman.predict` and :func:`fusion.kalman.updat
 from __future__ import annotations
 
 import math
+from collections import deque
 from typing import Any, NamedTuple
 
 import numpy as np
@@ -2161,8 +2162,19 @@ def _fused_pose(state: FilterState, params: ErrorModelParams) -> Pose2D:
     return Pose2D(state.t_ns, sol.x_e, sol.y_e, theta)
 
 
+MAX_CLOSED_EVENTS = 1000
+"""closed change events an :class:`ErrorModelFilter` keeps (the newest; older ones are
+counted in ``closed_events_dropped``): the daemon reports each event in ``/diagnostics``
+as it happens and never reads them back, so a list of them all grew for as long as it ran
+(~0.5 KiB an event, a dozen a minute in ``bench.soak``); a benchmark's run has far fewer."""
+
+
 class ErrorModelFilter:
-    """Stateful wrapper around :func:`step` (the daemon's and benchmarks' entry point)."""
+    """Stateful wrapper around :func:`step` (the daemon's and benchmarks' entry point).
+
+    ``closed_events``: the newest :data:`MAX_CLOSED_EVENTS` events that ended, oldest
+    first; ``closed_events_dropped`` counts the older ones it no longer holds.
+    """
 
     def __init__(
         self,
@@ -2173,12 +2185,15 @@ class ErrorModelFilter:
         self.geometry = geometry
         self.params = params or ErrorModelParams()
         self.state = initial_state(geometry, self.params, start)
-        self.closed_events: list[ChangeEvent] = []
+        self.closed_events: deque[ChangeEvent] = deque(maxlen=MAX_CLOSED_EVENTS)
+        self.closed_events_dropped = 0
 
     def step(self, frame: SensorFrame) -> FusionOutput:
         self.state, out = step(self.state, frame, self.geometry, self.params)
         for event in out.events:
             if event.end_ns is not None:
+                if len(self.closed_events) == MAX_CLOSED_EVENTS:
+                    self.closed_events_dropped += 1
                 self.closed_events.append(event)
         return out
 
@@ -2191,5 +2206,6 @@ class ErrorModelFilter:
         return self.state.calibration
 
     def all_events(self) -> list[ChangeEvent]:
-        """Closed events plus the ones still open (end_ns None)."""
+        """Closed events (the newest :data:`MAX_CLOSED_EVENTS`) plus the ones still open
+        (end_ns None)."""
         return [*self.closed_events, *self.state.open_events.events]

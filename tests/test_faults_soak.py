@@ -9,14 +9,14 @@ import json
 import subprocess
 import sys
 from pathlib import Path
+from types import SimpleNamespace
 
 import pytest
 
 from tests.daemon_helpers import ROOT, posd_env
 
-pytestmark = pytest.mark.slow  # 20 s of daemon
 
-
+@pytest.mark.slow  # 20 s of daemon
 def test_short_soak_passes_its_own_checks(tmp_path: Path) -> None:
     out = tmp_path / "soak.json"
     proc = subprocess.run(
@@ -38,3 +38,63 @@ def test_short_soak_passes_its_own_checks(tmp_path: Path) -> None:
     assert result["ticks_unaccounted_outside_disk_full_windows"] == 0
     assert result["ticks"] >= 0.34 * 60 * 100 * 0.8
     assert "verdict" in proc.stdout
+
+
+def test_closed_change_events_are_bounded(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The daemon's filter keeps only the newest MAX_CLOSED_EVENTS ended events (it
+    reports each one in /diagnostics as it happens): before, every ended event of the run
+    stayed in a list, part of bench.soak's memory growth."""
+    from fusion import error_model
+    from fusion.change_detection import ChangeEvent
+    from fusion.types import VehicleGeometry
+
+    ended = iter(range(10**9))
+
+    def fake_step(state: object, frame: object, geometry: object, params: object) -> object:
+        k = next(ended)
+        event = ChangeEvent("wheel_slip", "odometry", k, k + 1, f"event {k}")
+        return state, SimpleNamespace(events=[event])
+
+    monkeypatch.setattr(error_model, "step", fake_step)
+    em = error_model.ErrorModelFilter(
+        VehicleGeometry(wheelbase_m=0.5, track_m=0.4, accel_lever_arm_m=0.5)
+    )
+    limit = error_model.MAX_CLOSED_EVENTS
+    for _ in range(limit + 250):
+        em.step(None)  # type: ignore[arg-type]
+    assert len(em.closed_events) == limit
+    assert em.closed_events_dropped == 250
+    # the newest are kept, oldest first, and all_events() still lists them
+    assert em.closed_events[0].start_ns == 250
+    assert em.closed_events[-1].start_ns == limit + 249
+    assert [e.start_ns for e in em.all_events()][-1] == limit + 249
+
+
+def test_memtrace_finds_what_grows(tmp_path: Path) -> None:
+    """bench.memtrace (the soak's --tracemalloc): snapshots taken while a list grows put
+    that list's allocation site at the top of the growth, with RSS and heap figures."""
+    import tracemalloc
+
+    from bench.memtrace import Tracer, compare
+
+    tracer = Tracer(tmp_path, interval_s=3600.0, frames=5, start_after_s=0.0)
+    tracemalloc.start(5)
+    try:
+        tracer.snapshot()
+        grown = [bytes(2048) for _ in range(500)]  # ~1 MiB, on this line
+        tracer.snapshot()
+    finally:
+        tracemalloc.stop()
+    report = compare(tmp_path)
+    top = report["top"][0]
+    assert top["count_diff"] >= 500 and top["kib"] >= 1000
+    assert top["frames"][0].endswith(f"{Path(__file__).name}:{_line_of('bytes(2048)')}")
+    assert report["traced_growth_mib"] is not None and report["traced_growth_mib"] >= 0.9
+    assert report["rss_growth_mib"] is not None
+    assert len(grown) == 500
+
+
+def _line_of(text: str) -> int:
+    """The line number of ``text`` in this file (its first occurrence in code)."""
+    lines = Path(__file__).read_text().splitlines()
+    return next(i for i, line in enumerate(lines, 1) if text in line and "_line_of" not in line)
