@@ -255,6 +255,8 @@ class AlarmStatistics(NamedTuple):
     last_residual: float = 0.0  # the previous clipped residual (for the lag-1 correlation)
     residual_power: float = 1.0  # EW mean of clipped r^2 ...
     residual_lag1: float = 0.0  # ... and of r_t r_(t-1)
+    gyro_step_normal_rps: float = 0.0  # the caller's: the largest one-tick gyro change
+    gyro_frozen_normal_ticks: int = 0  # ... and longest run of an unchanged gyro value
 
 
 class AlarmVerdict(NamedTuple):
@@ -364,5 +366,7 @@ def alarm_step(
         clipped,
         power,
         lag1,
+        stats.gyro_step_normal_rps,
+        stats.gyro_frozen_normal_ticks,
     )
     return new, AlarmVerdict(transient, sustained, threshold, residual, *shown)

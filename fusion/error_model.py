@@ -501,6 +501,10 @@ class AlarmEvidence(NamedTuple):
     excursion_ticks: int = 0  # the vote's sums since the alarm CUSUM left zero
     excursion_gyro_rps: float = 0.0
     excursion_wheels_rps: float = 0.0
+    gyro_step_rps: float = 0.0  # the largest one-tick change of the gyro value this period
+    gyro_step_sign: float = 0.0  # its sign
+    previous_gyro_step_rps: float = 0.0  # ... and the previous period's, with its sign
+    previous_gyro_step_sign: float = 0.0
 
     def next_period(self, excursion: bool) -> AlarmEvidence:
         """The run counters only (a new update period), and the excursion's sums while
@@ -510,6 +514,8 @@ class AlarmEvidence(NamedTuple):
             right_still_ticks=self.right_still_ticks,
             gyro_frozen_ticks=self.gyro_frozen_ticks,
             last_yaw_rate=self.last_yaw_rate,
+            previous_gyro_step_rps=self.gyro_step_rps,
+            previous_gyro_step_sign=self.gyro_step_sign,
             excursion_ticks=self.excursion_ticks if excursion else 0,
             excursion_gyro_rps=self.excursion_gyro_rps if excursion else 0.0,
             excursion_wheels_rps=self.excursion_wheels_rps if excursion else 0.0,
@@ -1597,9 +1603,13 @@ def _alarm_evidence(
             along += 0.5 * (d_left + d_right) - v_a_mid * dt
             along_ticks += 1
     frozen = 0
+    step, step_sign = ev.gyro_step_rps, ev.gyro_step_sign
     if gyro_ok:
-        change = abs(frame.yaw_rate_rps - ev.last_yaw_rate)
+        signed = frame.yaw_rate_rps - ev.last_yaw_rate
+        change = abs(signed)
         frozen = ev.gyro_frozen_ticks + 1 if change < 0.01 * params.gyro_resolution_rps else 0
+        if change > step:  # (NaN before the first valid value: never)
+            step, step_sign = change, math.copysign(1.0, signed)
     vote_ticks, vote_gyro, vote_wheels = ev.vote_ticks, ev.vote_gyro_rps, ev.vote_wheels_rps
     excursion = (ev.excursion_ticks, ev.excursion_gyro_rps, ev.excursion_wheels_rps)
     speed_lp = watch.speed_lp_mps
@@ -1633,6 +1643,10 @@ def _alarm_evidence(
         frozen,
         frame.yaw_rate_rps if gyro_ok else ev.last_yaw_rate,
         *excursion,
+        step,
+        step_sign,
+        ev.previous_gyro_step_rps,
+        ev.previous_gyro_step_sign,
     )
 
 
@@ -1681,6 +1695,59 @@ def _period_vote(
     if abs(moved_wheels) > bound and abs(moved_wheels) > 2.0 * abs(moved_gyro):
         return "wheels", moved_wheels, words
     return None, 0.0, words
+
+
+_GYRO_JUMP_FACTOR = 2.0
+"""a one-tick change of the gyro value beyond twice the largest of normal operation"""
+_GYRO_FROZEN_FACTOR = 2
+
+
+def _gyro_misbehaved(
+    evidence: AlarmEvidence, stats: AlarmStatistics, nu: float, period_s: float
+) -> tuple[float, str] | None:
+    """The gyro did, around this alarm, what it never did while the alarm statistics
+    learnt what is normal, in the direction that explains Eq. 11's innovation: (size in
+    deg/s, what it did in words), else None.
+
+    Two sensors that disagree cannot say which of them is wrong; a sensor that behaves
+    as it never behaves when working can. What is normal is learnt on the vehicle, not
+    assumed: a car's CAN yaw signal holds one code for seconds and changes by one code
+    per tick, a skid-steer's IMU on grass jumps by 0.16 rad/s in a tick, the paper's
+    gyro through its prefilter changes by at most 0.03 rad/s. So:
+
+    - **a jump**: the gyro value changed in one tick (this period or the last) by more
+      than ``_GYRO_JUMP_FACTOR`` times the largest one-tick change seen in normal
+      operation, and in the direction that moves the gyro heading away from the wheels'
+      (nu = theta_e - theta_g falls when the gyro rate jumps up): a gyro that died to its
+      zero-rate code in a turn, or a bias step. A real yaw motion that fast would have
+      jolted the gyro as hard in normal operation too.
+    - **frozen**: the gyro value has not moved (to 1 % of a code) for more than
+      ``_GYRO_FROZEN_FACTOR`` times the longest such run of normal operation and at least
+      ``_FROZEN_TICKS`` ticks: a live, noisy gyro never holds its value; one whose bus
+      signal holds codes for seconds learns so and is not suspected.
+
+    Nothing is suspected before the statistics have seen the gyro move at all."""
+    if stats.gyro_step_normal_rps <= 0.0:
+        return None
+    step, sign = evidence.gyro_step_rps, evidence.gyro_step_sign
+    if evidence.previous_gyro_step_rps > step:
+        step, sign = evidence.previous_gyro_step_rps, evidence.previous_gyro_step_sign
+    normal = stats.gyro_step_normal_rps
+    if step > _GYRO_JUMP_FACTOR * normal and sign * nu < 0.0:
+        return math.degrees(sign * step), (
+            f"its value jumped {math.degrees(sign * step):+.2f} deg/s in one tick, beyond "
+            f"{_GYRO_JUMP_FACTOR:g} x the largest one-tick change of normal operation "
+            f"({math.degrees(normal):.3f} deg/s), away from the wheels' turn"
+        )
+    frozen, normal_frozen = evidence.gyro_frozen_ticks, stats.gyro_frozen_normal_ticks
+    if frozen >= max(_FROZEN_TICKS, _GYRO_FROZEN_FACTOR * normal_frozen + 1):
+        # the size: how fast the headings parted over the update period
+        return math.degrees(-nu / period_s), (
+            f"its value has not moved for {frozen} ticks (frozen?; the longest such run "
+            f"of normal operation: {normal_frozen} ticks) while the wheels' heading "
+            "parted from it"
+        )
+    return None
 
 
 def _heading_alarm(
@@ -1737,6 +1804,13 @@ def _heading_alarm(
         var = stats.along_variance
         var = along * along if not math.isfinite(var) else var + (along * along - var) / n
         stats = stats._replace(along_variance=var)
+    if learn and not alarm:
+        stats = stats._replace(
+            gyro_step_normal_rps=max(stats.gyro_step_normal_rps, evidence.gyro_step_rps),
+            gyro_frozen_normal_ticks=max(
+                stats.gyro_frozen_normal_ticks, evidence.gyro_frozen_ticks
+            ),
+        )
     if not alarm:
         if not learn:
             return open_events, stats, clear
@@ -1784,6 +1858,11 @@ def _heading_alarm(
             f"{ticks * consts.dt:.2f} s while the {other.replace('_', ' ')} travelled "
             f"{size:.3f} m over the last {period_s:.2f} s and the gyro turned as if both rolled"
         )
+    elif (misbehaved := _gyro_misbehaved(evidence, stats, nu, period_s)) is not None:
+        cause, component = "gyro_bias_change", "gyro"
+        size, unit = misbehaved
+        what = f"the gyro: {unit}"
+        unit = "deg/s"
     elif vote == "gyro":
         cause, component = "gyro_bias_change", "gyro"
         size, unit = math.degrees(moved), "deg/s"

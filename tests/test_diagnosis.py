@@ -17,6 +17,7 @@ from fusion.change_detection import (
     cusum_threshold_for_run_length,
     siegmund_run_length,
 )
+from fusion.error_model import AlarmEvidence, _gyro_misbehaved
 
 
 def _alarms(innovations: np.ndarray, alpha: float, arm: int = 100) -> tuple[int, int, int]:
@@ -126,3 +127,44 @@ def test_dead_accelerometer_is_named(simulate) -> None:
     first = case["first_alarm"]
     assert first is not None and first["cause"] == "accelerometer_stuck"
     assert first["component"] == "accelerometer"
+
+
+def test_a_gyro_that_dies_in_a_turn_is_named_as_the_gyro(simulate) -> None:
+    # the gyro reads its zero-rate code from one tick to the next in a turn: Eq. 11's
+    # gate fails within a tick or two, before any monitor has a window; the jump of the
+    # gyro value, beyond anything it did while the alarms learnt, names it (this seed's
+    # first alarm blamed the left wheel before)
+    case = simulate("gyro_dead", 6)
+    first = case["first_alarm"]
+    assert first is not None and case["latency_s"] <= 0.2
+    assert (first["cause"], first["component"]) == ("gyro_bias_change", "gyro")
+    assert "jumped" in first["text"] and "normal operation" in first["text"]
+
+
+def _gyro_evidence(step: float, frozen: int = 0) -> AlarmEvidence:
+    return AlarmEvidence(
+        gyro_step_rps=abs(step), gyro_step_sign=math.copysign(1.0, step), gyro_frozen_ticks=frozen
+    )
+
+
+def test_the_gyro_is_suspected_only_for_what_it_never_did_normally() -> None:
+    learnt = AlarmStatistics(gyro_step_normal_rps=0.02, gyro_frozen_normal_ticks=0)
+    # a jump three times the largest normal one-tick change, pulling the gyro heading
+    # away from the wheels' (the rate up: nu = theta_e - theta_g falls)
+    size, words = _gyro_misbehaved(_gyro_evidence(+0.06), learnt, -0.01, 0.1) or (0, "")
+    assert size == pytest.approx(math.degrees(0.06)) and "jumped" in words
+    # the same jump with the innovation of the other sign is not what broke Eq. 11
+    assert _gyro_misbehaved(_gyro_evidence(+0.06), learnt, +0.01, 0.1) is None
+    # within twice the normal: a turn the vehicle can do
+    assert _gyro_misbehaved(_gyro_evidence(+0.035), learnt, -0.01, 0.1) is None
+    # the previous period's jump counts too (an alarm a tick after the period ended)
+    carried = AlarmEvidence(previous_gyro_step_rps=0.06, previous_gyro_step_sign=-1.0)
+    assert _gyro_misbehaved(carried, learnt, +0.01, 0.1) is not None
+    # frozen: a noisy gyro that never held its value, now for 6 ticks
+    size, words = _gyro_misbehaved(_gyro_evidence(0.0, frozen=6), learnt, -0.01, 0.1) or (0, "")
+    assert "not moved for 6 ticks" in words and size == pytest.approx(math.degrees(0.1))
+    # a bus signal that holds one code for 2 s in normal driving is not suspected
+    bus = learnt._replace(gyro_frozen_normal_ticks=200)
+    assert _gyro_misbehaved(_gyro_evidence(0.0, frozen=250), bus, -0.01, 0.1) is None
+    # nothing before the gyro has been seen to move at all
+    assert _gyro_misbehaved(_gyro_evidence(+1.0), AlarmStatistics(), -0.01, 0.1) is None
