@@ -1,7 +1,7 @@
 """Benchmark of the acquisition daemon on the virtual backend.
 
     python -m bench.daemon --seconds 60 --json PATH [--config FILE]
-        [--live-client none|reading|stalled|off|all]
+        [--live-client none|reading|stalled|off|all] [--repeats N]
 
 Runs the real daemon (:class:`services.daemon.Daemon`, same code as ``posd run``) in this
 process for ``--seconds`` of real time and reports what it measured:
@@ -13,6 +13,7 @@ process for ``--seconds`` of real time and reports what it measured:
 - CPU % of one core: process CPU time (all threads: sampling loop, HAL worker, MCAP
   writer) over wall time;
 - MCAP bytes per second of run;
+- the foxglove-sdk's own threads' CPU (the live view's sending; ``live_sdk_cpu_percent``);
 - the per-tick cost split from ``/daq/timing`` (HAL read and pipeline, medians).
 
 Targets: lateness p99 <= 2 ms, max <= 10 ms, no missed tick in a 10-minute run (issue 4);
@@ -24,7 +25,10 @@ channel and reads everything (``reading``: also its first message's latency afte
 subscribing) or stops reading after subscribing (``stalled``), or the live view off
 (``off``); ``all`` runs none, reading and stalled one after the other and compares them:
 with a client, 0 missed ticks and at most +1.5 points of CPU (issue 15). The CPU is the
-daemon process's (the client's own is not counted).
+daemon process's (the client's own is not counted). ``--repeats N`` (with ``all``) runs N
+rounds of none, reading and stalled, interleaved so that the machine's load drifts over
+all three alike, and judges the medians: of the missed ticks, and of each round's CPU
+points over that round's run without a client.
 The machine is shared; the figures are printed as measured, with the load average at
 start and end.
 """
@@ -75,6 +79,29 @@ def _timing_medians(files: list[str]) -> dict[str, float]:
         "process_us_median": statistics.median(proc),
         "process_us_p99": sorted(proc)[max(0, int(0.99 * len(proc)) - 1)],
     }
+
+
+def _thread_cpu_s() -> dict[str, float]:
+    """CPU seconds (user + system) of each thread of this process, by ``tid:name``."""
+    ticks = os.sysconf("SC_CLK_TCK")
+    out: dict[str, float] = {}
+    for tid in os.listdir("/proc/self/task"):
+        try:
+            name = Path(f"/proc/self/task/{tid}/comm").read_text().strip()
+            fields = Path(f"/proc/self/task/{tid}/stat").read_text().rsplit(")", 1)[1].split()
+        except OSError:  # the thread ended
+            continue
+        out[f"{tid}:{name}"] = (int(fields[11]) + int(fields[12])) / ticks
+    return out
+
+
+def _sdk_cpu_percent(before: dict[str, float], after: dict[str, float], wall: float) -> float:
+    """The foxglove-sdk's own threads (its tokio runtime: ``tokio-rt-worker``) over a run,
+    % of one core: the live view's sending, beside the MCAP writer thread's publishing."""
+    used = sum(
+        cpu - before.get(key, 0.0) for key, cpu in after.items() if key.endswith(":tokio-rt-worker")
+    )
+    return 100.0 * used / wall if wall > 0 else 0.0
 
 
 def _free_port() -> int:
@@ -182,9 +209,11 @@ def run(
         )
     load_start = os.getloadavg()
     daemon = Daemon(cfg, config_source=config or "", notifier=Notifier({}))
+    threads0 = _thread_cpu_s()
     wall0 = time.monotonic()
     summary = daemon.run()
     wall = time.monotonic() - wall0
+    sdk_cpu_percent = _sdk_cpu_percent(threads0, _thread_cpu_s(), wall)
     client_stats: dict[str, Any] = {}
     if client is not None:
         try:
@@ -214,6 +243,7 @@ def run(
         "messages_written": summary.messages_written,
         "messages_dropped": summary.messages_dropped,
         "writer_cpu_us_per_tick": summary.writer_cpu_us_per_tick,
+        "live_sdk_cpu_percent": sdk_cpu_percent,
         "end_point_error_m": summary.end_point_error_m,
         "loadavg_start": load_start,
         "loadavg_end": os.getloadavg(),
@@ -250,6 +280,13 @@ def main(argv: list[str] | None = None) -> int:
         "a client that stopped reading (stalled), the live view off (off), or none, "
         "reading and stalled in turn (all)",
     )
+    parser.add_argument(
+        "--repeats",
+        type=int,
+        default=1,
+        metavar="N",
+        help="with --live-client all: N interleaved rounds, judged on their medians",
+    )
     parser.add_argument("--serve-client", choices=("reading", "stalled"), help=argparse.SUPPRESS)
     parser.add_argument("--port", type=int, help=argparse.SUPPRESS)
     parser.add_argument(
@@ -263,30 +300,62 @@ def main(argv: list[str] | None = None) -> int:
     if args.serve_client:
         return _client_main(args.serve_client, args.port, args.json)
     modes = ["none", "reading", "stalled"] if args.live_client == "all" else [args.live_client]
-    runs: dict[str, dict[str, Any]] = {}
-    for mode in modes:
-        with tempfile.TemporaryDirectory(prefix="posd-bench-") as tmp:
-            runs[mode] = run(
-                args.seconds, args.config, args.keep or tmp, args.realtime_priority, mode
-            )
-        if len(modes) > 1:
-            print(_report(runs[mode]) + "\n")
-    result = dict(runs[modes[0]])
+    if args.repeats < 1 or (args.repeats > 1 and len(modes) == 1):
+        parser.error("--repeats N: N >= 1, and more than 1 only with --live-client all")
+    rounds: list[dict[str, dict[str, Any]]] = []
+    for k in range(args.repeats):
+        runs: dict[str, dict[str, Any]] = {}
+        for mode in modes:
+            with tempfile.TemporaryDirectory(prefix="posd-bench-") as tmp:
+                runs[mode] = run(
+                    args.seconds, args.config, args.keep or tmp, args.realtime_priority, mode
+                )
+            if len(modes) > 1:
+                print(f"round {k + 1}/{args.repeats}: " + _report(runs[mode]) + "\n")
+        rounds.append(runs)
+    runs = rounds[-1]
+    result = dict(rounds[0][modes[0]])
     if len(modes) > 1:
+        # the medians over the rounds: missed ticks, CPU, and each round's CPU points
+        # over its own run without a client (the load drifts between rounds)
+        points = {
+            m: statistics.median(r[m]["cpu_percent"] - r["none"]["cpu_percent"] for r in rounds)
+            for m in modes
+        }
+        runs = {
+            m: {
+                **rounds[0][m],
+                "missed": statistics.median(r[m]["missed"] for r in rounds),
+                "cpu_percent": statistics.median(r[m]["cpu_percent"] for r in rounds),
+                "writer_cpu_us_per_tick": statistics.median(
+                    r[m]["writer_cpu_us_per_tick"] for r in rounds
+                ),
+                "live_lag_reports": statistics.median(r[m]["live_lag_reports"] for r in rounds),
+                "live_sdk_cpu_percent": statistics.median(
+                    r[m]["live_sdk_cpu_percent"] for r in rounds
+                ),
+            }
+            for m in modes
+        }
         result["live_runs"] = runs
-        base = runs["none"]["cpu_percent"]
-        result["live_cpu_points"] = {m: r["cpu_percent"] - base for m, r in runs.items()}
+        result["live_rounds"] = rounds
+        result["live_cpu_points"] = points
+        result["live_cpu_points_rounds"] = {
+            m: [r[m]["cpu_percent"] - r["none"]["cpu_percent"] for r in rounds] for m in modes
+        }
         result["live_meets"] = {
-            m: r["missed"] == 0 and r["cpu_percent"] - base <= LIVE_CPU_POINTS_MAX
-            for m, r in runs.items()
+            m: runs[m]["missed"] == 0 and points[m] <= LIVE_CPU_POINTS_MAX
+            for m in modes
             if m != "none"
         }
         print(
             "bench.daemon live view: "
+            + (f"medians of {args.repeats} rounds: " if args.repeats > 1 else "")
             + "; ".join(
-                f"{m}: missed {r['missed']}, CPU {r['cpu_percent']:.2f} % "
-                f"({r['cpu_percent'] - base:+.2f} points; MCAP writer thread, which "
-                f"publishes, {r['writer_cpu_us_per_tick']:.0f} us per tick)"
+                f"{m}: missed {r['missed']:g}, CPU {r['cpu_percent']:.2f} % "
+                f"({result['live_cpu_points'][m]:+.2f} points; MCAP writer thread, which "
+                f"publishes, {r['writer_cpu_us_per_tick']:.0f} us per tick; foxglove-sdk "
+                f"threads {r['live_sdk_cpu_percent']:.2f} %)"
                 + (
                     f", first message {1e3 * r['live_first_message_s']:.0f} ms"
                     if r.get("live_first_message_s") is not None
@@ -333,6 +402,7 @@ def _report(result: dict[str, Any]) -> str:
             else ""
         )
         + f", lagging-client reports {result['live_lag_reports']}",
+        f"  live CPU  foxglove-sdk threads {result['live_sdk_cpu_percent']:.2f} % of one core",
         f"  MCAP      {result['mcap_bytes_per_s'] / 1e3:.1f} kB/s, "
         f"{result['messages_dropped']} messages dropped",
     ]
