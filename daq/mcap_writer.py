@@ -25,17 +25,22 @@ I/O error: ``stats.last_error``, the error log, ``on_error``), finishes the old 
 it is, recreates the directory and starts a new file at once; if the old file was
 unlinked (no name left, its data unreachable), the messages written since the last
 flush that found it in place are written again into the new file, so nothing logged
-after the removal is lost. If no new file can be made, the usual retry every
-``retry_interval_s`` applies.
+after the removal is lost. They are read back from the unlinked file itself (it stays
+readable through the open descriptor: files are opened read-write), from the position of
+the last good check on, with mcap's stream reader; no copy of them is kept meanwhile
+(keeping every message's bytes for 0.5 s cost the writer ~15 % of its time). If no new
+file can be made, the usual retry every ``retry_interval_s`` applies.
 """
 
 from __future__ import annotations
 
 import collections
 import contextlib
+import io
 import logging
 import os
 import queue
+import struct
 import threading
 import time
 from collections.abc import Callable, Iterable, Mapping
@@ -53,7 +58,7 @@ DIR_MODE = 0o750
 """mode of every directory the writer (or :func:`make_log_dir`) creates"""
 
 _OPEN_FLAGS = (
-    os.O_WRONLY
+    os.O_RDWR  # read back by the removed-file check (McapLogWriter._read_back)
     | os.O_CREAT
     | os.O_EXCL
     | getattr(os, "O_CLOEXEC", 0)
@@ -61,8 +66,8 @@ _OPEN_FLAGS = (
 )
 
 _REWRITE_LIMIT_BYTES = 16 << 20
-"""most encoded bytes kept for rewriting after a removal (a writer that is never
-flushed stops keeping them past this; the daemon keeps ~0.5 s, well under 1 MiB)"""
+"""most file bytes read back for rewriting after a removal (a writer that is never
+flushed gets past this; the daemon's 0.5 s are ~50 kB)"""
 
 
 def make_log_dir(path: str | os.PathLike[str], mode: int = DIR_MODE) -> None:
@@ -88,9 +93,10 @@ def make_log_dir(path: str | os.PathLike[str], mode: int = DIR_MODE) -> None:
 
 
 def create_exclusive(path: str | os.PathLike[str], mode: int = FILE_MODE) -> Any:
-    """A new file opened for binary writing with ``mode`` whatever the umask
-    (``O_CREAT | O_EXCL | O_NOFOLLOW``, then ``fchmod``); FileExistsError if anything
-    (a file, a symlink) is already at ``path``: nothing is ever overwritten."""
+    """A new file opened for binary writing (its descriptor reads too) with ``mode``
+    whatever the umask (``O_CREAT | O_EXCL | O_NOFOLLOW``, then ``fchmod``);
+    FileExistsError if anything (a file, a symlink) is already at ``path``: nothing is
+    ever overwritten."""
     fd = os.open(path, _OPEN_FLAGS, mode)
     try:
         os.fchmod(fd, mode)
@@ -267,11 +273,9 @@ class McapLogWriter:
         self.reports: collections.deque[str] = collections.deque(maxlen=100)
         """error texts each to be reported on their own (a file found removed), drained
         by :class:`BackgroundLogWriter`; the count-based ``last_error`` may hide them"""
-        self._unverified: list[tuple[str, int, bytes, int]] = []
-        """(topic, log_time, encoded data, publish_time) written to the current file
-        since the last flush that found it still at its path: what an ``rm`` would take"""
-        self._unverified_bytes = 0
-        self._unverified_complete = True
+        self._verified_at = 0
+        """position in the current file up to which a flush found it still at its path;
+        what follows is what an ``rm`` would take"""
 
     # -- channels ----------------------------------------------------------------------
 
@@ -338,7 +342,7 @@ class McapLogWriter:
                 path.unlink()
             raise
         self._file = opened
-        self._forget_unverified()
+        self._verified_at = 0
         self.files.append(path)
         self.stats.files_opened += 1
         self._last_flush = time.monotonic()
@@ -392,7 +396,6 @@ class McapLogWriter:
         add = opened.writer.add_message
         channels = self._channels
         done: list[tuple[str, int, bytes, int]] = []
-        size = 0
         for k, (topic, log_time_ns, message) in enumerate(records):
             channel = channels.get(topic) or self._resolve(topic)
             if type(message) is bytes:
@@ -412,10 +415,7 @@ class McapLogWriter:
                 stats.messages_lost += len(records) - k
                 break
             done.append((topic, log_time_ns, data, publish))
-            size += len(data)
         stats.messages_written += len(done)
-        if self._file is opened:
-            self._keep_unverified(done, size)
         if self.on_encoded is not None and done:
             self.on_encoded(done)
         return len(done)
@@ -426,14 +426,6 @@ class McapLogWriter:
             raise UnknownTopicError(topic)
         self.add_channel(topic, encoder)
         return self._channels[topic]
-
-    def _keep_unverified(self, done: list[tuple[str, int, bytes, int]], size: int) -> None:
-        if self._unverified_complete:
-            self._unverified += done
-            self._unverified_bytes += size
-            if self._unverified_bytes > _REWRITE_LIMIT_BYTES:
-                self._forget_unverified()
-                self._unverified_complete = False
 
     def _rotate_or_open(self) -> None:
         if self._file is not None:
@@ -449,11 +441,6 @@ class McapLogWriter:
             self.rotate_seconds is not None
             and time.monotonic() - opened.opened_monotonic >= self.rotate_seconds
         )
-
-    def _forget_unverified(self) -> None:
-        self._unverified = []
-        self._unverified_bytes = 0
-        self._unverified_complete = True
 
     @staticmethod
     def _whereabouts(opened: _OpenFile) -> str | None:
@@ -477,7 +464,7 @@ class McapLogWriter:
             return False
         what = self._whereabouts(opened)
         if what is None:
-            self._forget_unverified()
+            self._verified_at = opened.stream.tell()
             return True
         self._file_lost(opened, what)
         return False
@@ -485,25 +472,25 @@ class McapLogWriter:
     def _file_lost(self, opened: _OpenFile, what: str) -> None:
         """The open file is no longer at its path: report it, finish it where it is if it
         still has a name, start a new file at once and, if it was unlinked, write into
-        the new file again what it held since the last check."""
+        the new file again what it held since the last check (:meth:`_read_back`)."""
         try:
             links = os.fstat(opened.stream.fileno()).st_nlink
         except (OSError, ValueError):
             links = 0
-        pending = self._unverified if links == 0 else []
-        complete = self._unverified_complete
-        self._forget_unverified()
+        topics = {c.channel_id: c.topic for c in self._channels.values()}
         self._drop_file()
         with contextlib.suppress(ValueError):
             self.files.remove(opened.path)
         self.stats.files_lost += 1
         self.stats.write_errors += 1
         self.stats.current_file_bytes = 0
+        pending: list[tuple[str, int, bytes, int]] = []
         if links == 0:
+            pending, problem = self._read_back(opened, self._verified_at, topics)
             fate = (
                 f"unlinked: its last {len(pending)} messages go into a new file"
-                if complete
-                else "unlinked: more than the rewrite limit since its last flush is lost"
+                if not problem
+                else f"unlinked: what it got since its last flush is lost ({problem})"
             )
             with contextlib.suppress(OSError, ValueError):
                 opened.stream.close()
@@ -525,17 +512,56 @@ class McapLogWriter:
             self._io_failed(exc)
             self.stats.messages_lost += len(pending)
             return
-        opened = self._file
+        fresh = self._file
+        if fresh is None:  # pragma: no cover - open() either sets it or raises
+            return
         try:
             for topic, log_time_ns, data, publish_ns in pending:
                 channel_id = self._channels[topic].channel_id
-                opened.writer.add_message(channel_id, log_time_ns, data, publish_ns)
+                fresh.writer.add_message(channel_id, log_time_ns, data, publish_ns)
         except OSError as exc:
             self._io_failed(exc)
             self.stats.messages_lost += len(pending)
             return
         self.stats.messages_rewritten += len(pending)
-        self._keep_unverified(pending, sum(len(r[2]) for r in pending))
+
+    @staticmethod
+    def _read_back(
+        opened: _OpenFile, start: int, topics: Mapping[int, str]
+    ) -> tuple[list[tuple[str, int, bytes, int]], str]:
+        """The messages an unlinked file got from position ``start`` (the last good check)
+        on, as ``(topic, log_time, data, publish_time)``, read through its descriptor
+        after closing the chunk in progress; and "" or what made that impossible."""
+        from mcap.exceptions import McapError
+        from mcap.records import Message
+        from mcap.stream_reader import StreamReader
+
+        try:
+            opened.writer.flush()  # type: ignore[no-untyped-call]
+            end = opened.stream.tell()
+            if end - start > _REWRITE_LIMIT_BYTES:
+                return [], f"{end - start} bytes, more than the rewrite limit"
+            fd = opened.stream.fileno()
+            parts: list[bytes] = []
+            at = start
+            while at < end:
+                part = os.pread(fd, end - at, at)
+                if not part:
+                    return [], f"it ends at byte {at}, not {end}"
+                parts.append(part)
+                at += len(part)
+        except (OSError, ValueError) as exc:
+            return [], f"cannot read it back: {exc}"
+        out: list[tuple[str, int, bytes, int]] = []
+        reader = StreamReader(io.BytesIO(b"".join(parts)), skip_magic=start > 0)
+        try:
+            for record in reader.records:
+                if isinstance(record, Message) and record.channel_id in topics:
+                    topic = topics[record.channel_id]
+                    out.append((topic, record.log_time, record.data, record.publish_time))
+        except (McapError, EOFError, ValueError, struct.error) as exc:
+            return out, f"read back {len(out)} messages, then: {exc}"
+        return out, ""
 
     def flush(self) -> None:
         """Close the chunk in progress and push everything to the OS (and disk if fsync)."""
@@ -593,7 +619,6 @@ class McapLogWriter:
     def _io_failed(self, exc: OSError) -> None:
         """Count the error and drop the broken file; the next write opens a new one."""
         self.stats.write_errors += 1
-        self._forget_unverified()
         self._retry_at = time.monotonic() + self.retry_interval_s
         self.stats.last_error = (
             f"MCAP write failed on {self.current_path or self.out_dir}: {exc}; "

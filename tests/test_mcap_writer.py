@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import math
+import shutil
 import signal
 import subprocess
 import sys
@@ -239,3 +240,73 @@ def test_size_capped_file_errors_are_counted_and_logging_resumes(tmp_path: Path)
         seen += [json.loads(m.data)["i"] for _t, m in back.messages]
     assert seen == sorted(seen) and len(set(seen)) == len(seen)
     assert seen[-1] > 3000  # logging resumed after the failures
+
+
+# -- the removed-file check reads an unlinked file back instead of keeping copies -----
+
+
+def _count_writer(out: Path, **kw: object) -> McapLogWriter:
+    w = McapLogWriter(out, **kw)  # type: ignore[arg-type]
+    w.add_channel("/count", CountingEncoder())
+    w.add_channel("/raw", CountingEncoder())
+    return w
+
+
+def _write_counts(w: McapLogWriter, first: int, last: int) -> None:
+    w.write_many(("/count", 1_700_000_000_000_000_000 + i, {"i": i}) for i in range(first, last))
+
+
+def _counts_in(path: Path) -> list[int]:
+    back = read_tolerant(path)
+    assert not back.error, (path, back.error)
+    return [json.loads(m.data)["i"] for m in back.by_topic("/count")]
+
+
+def test_writer_holds_no_reference_to_written_messages(tmp_path: Path) -> None:
+    """Between flushes the writer keeps nothing of what it wrote (the bytes are in mcap's
+    chunk, and on disk after the flush): before, every message's bytes were kept until
+    the next flush for the removed-file rewrite, ~1000 objects a flush that cost the
+    writer thread ~15 % of its time."""
+    w = _count_writer(tmp_path)
+    payload = json.dumps({"i": 7}).encode() + b" " * 600  # not interned, not shared
+    before = sys.getrefcount(payload)
+    for _ in range(20):
+        assert w.write("/raw", 1_700_000_000_000_000_000, payload)
+    assert sys.getrefcount(payload) == before
+    w.close()
+
+
+def test_removed_before_the_first_flush_gets_everything_from_the_start(tmp_path: Path) -> None:
+    """Nothing of the file was verified yet (no flush): the whole unlinked file is read
+    back, header included, and every message goes into the new file."""
+    out = tmp_path / "logs"
+    w = _count_writer(out)
+    _write_counts(w, 0, 40)
+    [old] = w.files
+    shutil.rmtree(out)
+    _write_counts(w, 40, 60)
+    w.flush()
+    assert w.stats.files_lost == 1 and w.stats.messages_rewritten == 60
+    [new] = w.files
+    assert new != old
+    w.close()
+    assert _counts_in(new) == list(range(60))
+    assert w.stats.messages_lost == 0
+
+
+def test_removed_then_rotated_keeps_the_unflushed_messages(tmp_path: Path) -> None:
+    """The rotation finds the file removed while messages are still in mcap's open chunk
+    (never flushed): they are flushed into the unlinked file, read back and rewritten."""
+    out = tmp_path / "logs"
+    w = _count_writer(out, rotate_bytes=1 << 30)
+    _write_counts(w, 0, 30)
+    w.flush()
+    shutil.rmtree(out)
+    _write_counts(w, 30, 50)  # in the open chunk only
+    w.rotate_bytes = 1  # the next batch rotates first
+    _write_counts(w, 50, 51)
+    w.close()
+    assert w.stats.files_lost == 1 and w.stats.messages_rewritten == 20
+    counts = sorted(i for f in w.files for i in _counts_in(f))
+    assert counts == list(range(30, 51))
+    assert w.stats.messages_lost == 0
