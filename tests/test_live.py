@@ -419,3 +419,18 @@ def test_replay_live_flags_are_checked(tmp_path: Path, flags: list[str], error: 
     assert done.returncode == 2
     assert done.stderr.startswith(f"posd replay: error: {error}"), done.stderr
     assert len(done.stderr.splitlines()) == 1 and "Traceback" not in done.stderr
+
+
+def test_replay_live_on_a_port_in_use_is_one_line(tmp_path: Path) -> None:
+    made = run_posd("run", "--offline", "--duration", "0.5", "--out", str(tmp_path / "log"))
+    assert made.returncode == 0, made.stderr
+    with socket.socket() as busy:
+        busy.bind(("127.0.0.1", 0))
+        busy.listen()
+        port = busy.getsockname()[1]
+        done = run_posd(
+            "replay", str(only_mcap(tmp_path / "log")), "--live", "--live-port", str(port)
+        )
+    assert done.returncode == 2
+    assert done.stderr.startswith(f"posd replay: error: --live: cannot listen on 127.0.0.1:{port}")
+    assert len(done.stderr.splitlines()) == 1

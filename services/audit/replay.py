@@ -876,7 +876,8 @@ def replay_log(
             waiting_line = f"posd replay: waiting for a client to subscribe on {server.url}"
             print(waiting_line, file=sys.stderr)
             waiting = time.perf_counter()
-            server.wait_for_subscriber()
+            while not server.wait_for_subscriber(0.2):  # a short wait: Ctrl-C gets through
+                pass  # (the SDK's threads may take the SIGINT, which wakes no other thread)
             waited = time.perf_counter() - waiting  # not the replay's time
         bar = ProgressBar(f"replay {log.path.name}") if progress else None
         recorded_ticks = raw_ticks(logs, (STATE_TOPIC, DIAGNOSTICS, *passthrough), progress=bar)
