@@ -4,11 +4,12 @@ in the shell (argcomplete)."""
 
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
 from pathlib import Path
 
-from tests.daemon_helpers import ROOT, posd_env, run_posd
+from tests.daemon_helpers import POSD, ROOT, posd_env, run_posd
 
 
 def test_a_mistyped_command_names_the_nearest() -> None:
@@ -58,3 +59,24 @@ def test_the_command_completes_in_the_shell(tmp_path: Path) -> None:
         )
         candidates = [c.strip() for c in out.read_text().split("\n")]
         assert expected in candidates, (line, candidates)
+
+
+def test_a_reader_that_goes_away_is_no_traceback() -> None:
+    """``posd check-config FILE | head -1`` where head has already gone: stdout is a pipe
+    whose read end is closed before posd writes (EPIPE on its first write)."""
+    read_end, write_end = os.pipe()
+    os.close(read_end)
+    try:
+        done = subprocess.run(
+            [*POSD, "check-config", str(ROOT / "configs" / "virtual.toml")],
+            stdout=write_end,
+            stderr=subprocess.PIPE,
+            env=posd_env(),
+            cwd=ROOT,
+            timeout=120,
+            check=False,
+        )
+    finally:
+        os.close(write_end)
+    err = done.stderr.decode()
+    assert done.returncode == 141 and "Traceback" not in err, err
