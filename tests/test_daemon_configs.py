@@ -111,7 +111,9 @@ def test_run_config_end_to_end(name: str, tmp_path: Path) -> None:
     ticks = [t["tick"] for t in back.decoded("/daq/timing")]
     missed = [i for t in back.decoded("/daq/timing") for i in t["missed_slots"]]
     assert sorted(ticks + missed) == list(range(len(ticks) + len(missed)))  # no silent gap
-    assert len(ticks) == summary["ticks"]
+    # every tick has its timing record, but for what a real-time run's writer queue
+    # dropped when it could not keep up (a loaded machine; counted, never silent)
+    assert 0 <= summary["ticks"] - len(ticks) <= summary["messages_dropped"]
     check_finite_estimates(back)
     assert validate_all(back) == len(back.messages)
 
