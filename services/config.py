@@ -697,14 +697,31 @@ def load_config(
         raise ConfigFileError(
             format_errors(exc, source=source, env_paths=env_paths, model=PosdConfig)
         ) from None
-    _validate_plugins(config, source)
+    _validate_plugins(config, source, env_paths)
     return config
 
 
 _CLI_FLAGS = {"daq.duration_s": "duration", "mcap.out_dir": "out", "daq.offline": "offline"}
 
 
-def _validate_plugins(config: PosdConfig, source: str) -> None:
+_LEADING_FIELD = re.compile(r"^([A-Za-z_]\w*(?:\.[A-Za-z_]\w*|\[\d+\])*)(?= = |: )")
+"""the dotted field a plugin's error line starts with (``fusion.gyro_bias_rw = ...``)"""
+
+
+def _attributed(text: str, source: str, env_paths: dict[str, str]) -> str:
+    """A plugin's error (one problem per line) with each line's origin in front, as
+    :func:`format_errors` writes them: the environment variable or flag that set the field
+    the line names, else the file (``POSD_FUSION__GYRO_BAIS_RW`` was reported as the
+    config file's)."""
+    lines = []
+    for line in text.splitlines():
+        field = _LEADING_FIELD.match(line)
+        origin = source if field is None else _origin_of(field.group(1), env_paths, source)
+        lines.append(f"{origin}: {line}")
+    return "\n".join(lines)
+
+
+def _validate_plugins(config: PosdConfig, source: str, env_paths: dict[str, str]) -> None:
     """Validate what other packages own (backend options, fusion params) without opening
     any device."""
     from hal.errors import HalError
@@ -716,7 +733,7 @@ def _validate_plugins(config: PosdConfig, source: str) -> None:
         # scenarios file) are read here, so a missing one is a config error, not a crash
         backend = create_backend(config.hal)
     except HalError as exc:
-        raise ConfigFileError(f"{source}: {exc}") from None
+        raise ConfigFileError(_attributed(str(exc), source, env_paths)) from None
     replay = backend.replay_mode()
     if config.daq.offline and replay == "timed":
         raise ConfigFileError(
@@ -735,8 +752,7 @@ def _validate_plugins(config: PosdConfig, source: str) -> None:
     try:
         validate_fusion_params(config.fusion)
     except FusionConfigError as exc:
-        lines = str(exc).splitlines()
-        raise ConfigFileError("\n".join(f"{source}: {line}" for line in lines)) from None
+        raise ConfigFileError(_attributed(str(exc), source, env_paths)) from None
 
 
 # -- printing -------------------------------------------------------------------------

@@ -325,3 +325,26 @@ def test_unknown_posd_variable_refused_by_run_and_check_config(tmp_path: Path) -
             "POSD_<SECTION>__<FIELD>[__<SUBFIELD>...], '__' between the parts)"
         ], proc.stderr
     assert not out.exists()
+
+
+@pytest.mark.parametrize(
+    ("variable", "value", "expected"),
+    [
+        (
+            "POSD_FUSION__GYRO_BAIS_RW",
+            "1e-5",
+            "fusion.gyro_bais_rw = 1e-05: unknown field; did you mean fusion.gyro_bias_rw?",
+        ),
+        ("POSD_FUSION__GYRO_BIAS_RW", "-1", "fusion.gyro_bias_rw = -1: Input should be greater"),
+        ("POSD_HAL__OPTIONS__SED", "1", "hal.options.sed = 1: unknown field; did you mean seed?"),
+    ],
+)
+def test_plugin_fields_set_from_the_environment_name_the_variable(
+    variable: str, value: str, expected: str
+) -> None:
+    """[fusion] and [hal.options] are validated by their own packages; a bad value there
+    that an environment variable set is that variable's, not the file's."""
+    with pytest.raises(ConfigFileError) as info:
+        load_config(ROOT / "configs" / "virtual.toml", environ={variable: value})
+    line = str(info.value).splitlines()[-1]
+    assert line.startswith(f"{variable} (environment): {expected}"), line
