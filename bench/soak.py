@@ -24,7 +24,8 @@ reports what it measured:
   daemon's own summary (``--json``);
 - resident memory (VmRSS of the daemon process, MiB) at READY=1, one minute later (after
   warm-up: imports, first chunk buffers, zstd contexts), and at the end; growth from the
-  one-minute mark to the end (target <= 5 MiB), sampled every second (max reported too);
+  one-minute mark to the end (target <= 1 MiB, issue 16), sampled every second (max
+  reported too);
 - watchdog: the longest gap between WATCHDOG=1 pings (must stay well below 2 s);
 - file integrity: every file read back with the ``mcap`` stream reader (CRCs checked):
   complete (footer reached), cut short (a disk-full window broke it: records up to the
@@ -65,7 +66,8 @@ from typing import Any
 from services.config import default_document, to_toml
 
 WATCHDOG_USEC = 2_000_000
-MEMORY_GROWTH_TARGET_MIB = 5.0
+MEMORY_GROWTH_TARGET_MIB = 1.0
+"""issue 16: RSS growth from the one-minute mark to the end of a 30-minute soak"""
 
 SOAK_SCENARIO = {
     "name": "soak_loop",
@@ -90,13 +92,15 @@ def random_sensor_faults(rng: random.Random, seconds: float) -> list[dict[str, A
     while t < seconds - 5.0:
         kind = rng.choice(["encoder_stop", "counter_jump", "adc_stuck", "gyro_bias_step"])
         wheel = rng.choice(["left_wheel", "right_wheel"])
+        fault: dict[str, Any]
         if kind == "encoder_stop":
             fault = {"kind": kind, "role": wheel, "end_s": t + rng.uniform(0.5, 3.0)}
         elif kind == "counter_jump":
             counts = rng.choice([-1, 1]) * rng.randint(50, 2000)
             fault = {"kind": kind, "role": wheel, "counts": counts}
         elif kind == "adc_stuck":
-            code: int | str = rng.choice(["low", "high", rng.randint(100, 900)])
+            codes: list[int | str] = ["low", "high", rng.randint(100, 900)]
+            code = rng.choice(codes)
             role = rng.choice(["yaw_rate", "accel_x", "accel_y"])
             fault = {"kind": kind, "role": role, "code": code, "end_s": t + rng.uniform(0.5, 2.0)}
         else:
