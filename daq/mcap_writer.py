@@ -46,7 +46,7 @@ import time
 from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Protocol
+from typing import IO, Any, Protocol, cast
 
 from mcap.writer import CompressionType, Writer
 
@@ -323,7 +323,7 @@ class McapLogWriter:
         try:
             st = os.fstat(stream.fileno())
             writer = Writer(
-                stream,
+                cast(IO[bytes], stream),  # a file as far as mcap goes: write/tell/flush
                 chunk_size=self.chunk_size,
                 compression=self._compression,
             )
