@@ -1,8 +1,9 @@
-"""``posd fleet scan`` and ``posd fleet report`` (:func:`register` adds ``fleet`` to
-:data:`services.cli.SUBCOMMANDS`). A user mistake (an input that names no file, a bad
-``--config``, an unreachable scheduler, an unreadable table, an unwritable output) is one
-line, ``posd fleet <command>: error: <message>``, exit status 2; a bad log is a row of the
-table, not an error. Ctrl-C during a scan writes what was done to the table (exit 130)."""
+"""``posd fleet scan``, ``posd fleet report`` and ``posd fleet simulate`` (:func:`register`
+adds ``fleet`` to :data:`services.cli.SUBCOMMANDS`). A user mistake (an input that names
+no file, a bad ``--config``, an unreachable scheduler, an unreadable table, an unwritable
+output) is one line, ``posd fleet <command>: error: <message>``, exit status 2; a bad log
+is a row of the table, not an error. Ctrl-C during a scan writes what was done to the
+table (exit 130)."""
 
 from __future__ import annotations
 
@@ -35,6 +36,35 @@ def _probability(text: str) -> float:
     if not 0.0 < value < 1.0:
         raise argparse.ArgumentTypeError(f"expected 0 < alpha < 1, got {text!r}")
     return value
+
+
+def _non_negative_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"expected 0 or more, got {text!r}")
+    return value
+
+
+def _seconds(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number of seconds, got {text!r}") from None
+    if not 0.0 < value < 86_400.0:
+        raise argparse.ArgumentTypeError(f"expected 0 < seconds < 86400, got {text!r}")
+    return value
+
+
+def _date(text: str) -> Any:
+    from services.fleet.simulate import parse_date
+
+    try:
+        return parse_date(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a date YYYY-MM-DD, got {text!r}") from None
 
 
 def _add_fleet(sub: Any) -> None:
@@ -86,6 +116,59 @@ def _add_fleet(sub: Any) -> None:
         default=None,
         help="family-wise significance of the drift table (default 0.01, Bonferroni)",
     )
+    m = fleet.add_parser(
+        "simulate",
+        help="write N virtual robots x D days of logs with a known answer (and wear)",
+        description="Run the virtual robot offline once a day per robot, each robot with its "
+        "own tyre radii, track and gyro bias (drawn from stated tolerances with --seed) and "
+        "an optional wear; each log carries its robot's mcap.robot_id and starts on its "
+        "day. Writes DIR/<robot>/<YYYY-MM-DD>/*.mcap and DIR/simulated-fleet.json (the "
+        "true parameters and sensor errors of every log).",
+    )
+    m.add_argument("--robots", metavar="N", type=_positive_int, required=True)
+    m.add_argument("--days", metavar="D", type=_positive_int, required=True)
+    m.add_argument("--out", metavar="DIR", required=True, help="a new or empty directory")
+    m.add_argument(
+        "--wear",
+        metavar="ROBOT:FIELD=VALUE[,...]",
+        action="append",
+        default=[],
+        help="a robot's wear per day (repeatable), e.g. 'sim-01:right_tyre_mm_per_day=0.1'; "
+        "fields: left_tyre_mm_per_day, right_tyre_mm_per_day, track_mm_per_day, "
+        "gyro_bias_dps_per_day; ROBOT: its id or index",
+    )
+    m.add_argument(
+        "--duration",
+        metavar="S",
+        type=_seconds,
+        default=None,
+        help="simulated seconds per log (default 20)",
+    )
+    m.add_argument("--seed", metavar="K", type=_non_negative_int, default=0)
+    m.add_argument(
+        "--start-date",
+        metavar="YYYY-MM-DD",
+        type=_date,
+        default=None,
+        help="the fleet's first day (default 2026-11-02); each log starts 08:00-16:00 UTC",
+    )
+    m.add_argument(
+        "--scenario",
+        metavar="NAME",
+        default=None,
+        help="a scenario of hal/virtual/scenarios.toml (default slalom_loop)",
+    )
+    m.add_argument(
+        "--config", metavar="FILE", help="a virtual-robot config to start from (default built-in)"
+    )
+    m.add_argument(
+        "--workers",
+        metavar="N",
+        type=_positive_int,
+        default=1,
+        help="run the logs as Dask tasks on an embedded cluster of N processes (default 1: "
+        "one after the other in this process; the same runs either way)",
+    )
 
 
 def _scan(args: argparse.Namespace) -> int:
@@ -112,10 +195,33 @@ def _report(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def _simulate(args: argparse.Namespace) -> int:
+    from services.fleet import simulate as sim
+
+    result = sim.simulate(
+        args.out,
+        robots=args.robots,
+        days=args.days,
+        wear=args.wear,
+        duration_s=args.duration if args.duration is not None else sim.DURATION_S,
+        seed=args.seed,
+        start_date=args.start_date or sim.START_DATE,
+        scenario=args.scenario or sim.SCENARIO,
+        config=args.config,
+        workers=args.workers,
+        progress=(lambda line: print(line, file=sys.stderr)) if sys.stderr.isatty() else None,
+    )
+    print(result.text())
+    return EXIT_OK
+
+
+_COMMANDS = {"scan": _scan, "report": _report, "simulate": _simulate}
+
+
 def _run(args: argparse.Namespace) -> int:
     name = f"fleet {args.fleet_command}"
     try:
-        return _scan(args) if args.fleet_command == "scan" else _report(args)
+        return _COMMANDS[args.fleet_command](args)
     except FleetError as exc:
         for line in str(exc).splitlines() or [type(exc).__name__]:
             print(f"posd {name}: error: {line}", file=sys.stderr)

@@ -67,6 +67,16 @@ from services.fleet.errors import FleetClusterError, FleetInputError, FleetOutpu
 
 ALLOWED_FAILURES = 3
 """workers a task may kill before Dask gives up on it (the embedded cluster's setting)"""
+EMBEDDED_CLUSTER_CONFIG: dict[str, Any] = {
+    "distributed.scheduler.allowed-failures": ALLOWED_FAILURES,
+    # the worker's statistical profiler samples the running task's stack every 10 ms in a
+    # thread of its own, for the dashboard's profile page, which the embedded cluster does
+    # not serve: a GIL hand-over 100 times a second and ~5 % of a replay task's CPU on top
+    # of it (a worker's CPU beside its 4.5-5 s replay task's own: 0.40-0.65 s with it,
+    # 0.17-0.41 s without)
+    "distributed.worker.profile.enabled": False,
+}
+"""the embedded ``LocalCluster``'s Dask settings (a real cluster's are its own)"""
 RETRIES = 2
 """Dask re-runs a task that raised this many times"""
 BATCH_ROWS = 32
@@ -304,7 +314,7 @@ def scan_log(task: LogTask, config: str | None = None) -> dict[str, Any]:
     from services.audit.errors import AuditError
     from services.audit.inspect import inspect_log
 
-    started = time.perf_counter()
+    started, cpu_started = time.perf_counter(), time.thread_time()
     row: dict[str, Any] = {
         "log_key": task.key,
         "files": list(task.files),
@@ -331,6 +341,7 @@ def scan_log(task: LogTask, config: str | None = None) -> dict[str, Any]:
     if config is not None and row.get("error") is None:
         _fill_from_replay(row, task, config)
     row["scan_seconds"] = time.perf_counter() - started
+    row["scan_cpu_seconds"] = time.thread_time() - cpu_started
     row["scanned_utc"] = datetime.now(UTC)
     return row
 
@@ -569,7 +580,7 @@ class Cluster:
         # group, and the client, not each worker, is to stop the scan (and then the cluster)
         restore = signal.signal(signal.SIGINT, signal.SIG_IGN) if _main_thread() else None
         try:
-            with dask.config.set({"distributed.scheduler.allowed-failures": ALLOWED_FAILURES}):
+            with dask.config.set(EMBEDDED_CLUSTER_CONFIG):  # the nannies pass it on
                 self.cluster = LocalCluster(  # type: ignore[no-untyped-call]
                     n_workers=n,
                     threads_per_worker=1,

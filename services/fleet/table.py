@@ -76,7 +76,8 @@ def base_columns() -> dict[str, Any]:
         "ok": pa.bool_(),
         "error": pa.string(),
         "error_kind": pa.string(),  # log | scan
-        "scan_seconds": pa.float64(),
+        "scan_seconds": pa.float64(),  # the task's wall time
+        "scan_cpu_seconds": pa.float64(),  # the task's CPU time (its thread's)
         "worker": pa.string(),  # the Dask worker's address
         "scanned_utc": utc,
     }
