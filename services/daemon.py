@@ -29,7 +29,7 @@ import signal
 import socket
 import sys
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field, replace
 from importlib.metadata import PackageNotFoundError, version
@@ -223,8 +223,13 @@ class Daemon:
         config_source: str = "",
         notifier: Notifier | None = None,
         out: TextIO | None = None,
+        wall_clock: Callable[[], WallClock] = WallClock.capture,
     ) -> None:
+        """``wall_clock``: how the run's wall-clock origin is taken at its start (every log
+        time is monotonic time plus that one offset): the system's, or a chosen day's for
+        a simulated fleet (:mod:`services.fleet.simulate`)."""
         self.config = config
+        self._capture_wall = wall_clock
         self.config_source = config_source
         self.notifier = notifier or Notifier()
         self.out = out or sys.stdout
@@ -329,7 +334,7 @@ class Daemon:
                 )
         cpu0 = time.process_time()
         started = time.monotonic()
-        wall = WallClock.capture()
+        wall = self._capture_wall()
         self._check_out_dir()
         backend = create_backend(cfg.hal)  # validates options; opens nothing
         if cfg.truth is not None:

@@ -170,15 +170,14 @@ def test_wear_specs() -> None:
         fleet_sim.make_robots(3, wear={"sim-07": wear})
 
 
-def test_the_clock_is_set_for_one_run_only() -> None:
+def test_a_run_is_given_its_day_on_the_wall_clock() -> None:
     from hal.clock import WallClock
 
     day = int(datetime(2026, 11, 5, 9, 30, tzinfo=UTC).timestamp()) * 10**9
-    with fleet_sim.wall_clock_at(day):
-        clock = WallClock.capture()
+    clock = fleet_sim.wall_clock_at(day)()
     assert clock.wall_at_start_ns == day
-    assert abs(clock.to_wall_ns(clock.monotonic_at_start_ns + 10**9) - day - 10**9) == 0
-    assert abs(WallClock.capture().wall_at_start_ns - day) > 86_400 * 10**9  # restored
+    assert clock.to_wall_ns(clock.monotonic_at_start_ns + 10**9) - day - 10**9 == 0
+    assert abs(WallClock.capture().wall_at_start_ns - day) > 86_400 * 10**9  # the system's
 
 
 def test_simulate_mistakes_are_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

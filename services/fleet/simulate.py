@@ -30,7 +30,7 @@ the effective track moves (``track_mm_per_day``), the gyro's fixed bias walks
 **The clock.** A robot's log of day ``d`` starts at ``--start-date`` + ``d`` days, at a
 seeded time between 08:00 and 16:00 UTC. The daemon takes its wall-clock origin from
 :meth:`hal.clock.WallClock.capture` (every log time is monotonic time plus that one
-offset); :func:`wall_clock_at` makes that capture return the chosen start for the run, so
+offset); the run is given :func:`wall_clock_at`, which takes the chosen start instead, so
 the recorded start, the message log times and their spacing are those of a run on that
 day (the file *names* keep the real time of writing; the directories name the day).
 
@@ -53,20 +53,19 @@ applied: a fleet depends only on the command's arguments (and ``--config``).
 
 from __future__ import annotations
 
-import contextlib
 import io
 import json
 import logging
 import math
 import os
 import re
-import threading
-from collections.abc import Callable, Iterator, Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import asdict, dataclass, field, fields
 from datetime import UTC, date, datetime, timedelta
 from pathlib import Path
 from typing import Any
 
+from hal.clock import WallClock, monotonic_ns
 from services.fleet.errors import FleetError, FleetInputError, FleetOutputError
 
 TYRE_RADIUS_SIGMA_M = 0.05e-3
@@ -215,27 +214,16 @@ def make_robots(n: int, seed: int = 0, wear: Mapping[str, Wear] | None = None) -
 
 # -- the clock ------------------------------------------------------------------------------
 
-_CLOCK_LOCK = threading.Lock()
 
+def wall_clock_at(wall_at_start_ns: int) -> Callable[[], WallClock]:
+    """A :class:`services.daemon.Daemon` ``wall_clock`` whose origin reads
+    ``wall_at_start_ns`` at the moment the run takes it (instead of the system's): the run
+    records that start and stamps every message with it plus the elapsed monotonic time."""
 
-@contextlib.contextmanager
-def wall_clock_at(wall_at_start_ns: int) -> Iterator[None]:
-    """While inside, :meth:`hal.clock.WallClock.capture` maps the monotonic clock to a wall
-    clock that reads ``wall_at_start_ns`` now (instead of the system's): a daemon started
-    inside records that start and stamps every message with it plus the elapsed
-    monotonic time. Process-wide while it lasts (one run at a time: a lock)."""
-    from hal.clock import WallClock, monotonic_ns
+    def capture() -> WallClock:
+        return WallClock(monotonic_at_start_ns=monotonic_ns(), wall_at_start_ns=wall_at_start_ns)
 
-    def capture(cls: type[WallClock]) -> WallClock:
-        return cls(monotonic_at_start_ns=monotonic_ns(), wall_at_start_ns=wall_at_start_ns)
-
-    with _CLOCK_LOCK:
-        original = WallClock.__dict__["capture"]
-        WallClock.capture = classmethod(capture)  # type: ignore[method-assign,assignment]
-        try:
-            yield
-        finally:
-            WallClock.capture = original  # type: ignore[method-assign]
+    return capture
 
 
 # -- the runs -------------------------------------------------------------------------------
@@ -407,8 +395,12 @@ def run_job(job: _Job) -> SimulatedLog:
     level = daemon_log.level
     daemon_log.setLevel(logging.ERROR)
     try:
-        with wall_clock_at(int(start.timestamp()) * 1_000_000_000):
-            summary = Daemon(cfg, config_source=job.config or "", out=io.StringIO()).run()
+        summary = Daemon(
+            cfg,
+            config_source=job.config or "",
+            out=io.StringIO(),
+            wall_clock=wall_clock_at(int(start.timestamp()) * 1_000_000_000),
+        ).run()
     finally:
         daemon_log.setLevel(level)
     files = sorted(str(p) for p in set(where.glob("*.mcap")) - before)
