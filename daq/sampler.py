@@ -120,7 +120,12 @@ class RealtimeTicker:
         # has nothing else to do then). No spinning.
         if deadline - now > self.fine_margin_ns:
             await asyncio.sleep((deadline - now - self.fine_margin_ns) / 1e9)
-            now = monotonic_ns()
+        else:
+            # behind (or due within the margin): still yield to the loop once, or a daemon
+            # late on every tick would never run its signal handlers (SIGTERM ignored
+            # until systemd's SIGKILL) nor its other tasks
+            await asyncio.sleep(0)
+        now = monotonic_ns()
         while now < deadline:
             time.sleep((deadline - now) / 1e9)
             now = monotonic_ns()

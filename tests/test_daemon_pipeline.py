@@ -54,6 +54,31 @@ def test_deadlines_are_absolute_and_missed_slots_are_recorded() -> None:
     assert sorted(indices + missed) == list(range(indices[-1] + 1))
 
 
+def test_a_ticker_behind_on_every_tick_still_lets_the_loop_run() -> None:
+    """Each tick's work takes longer than the period, so every next_tick() is already
+    due: a SIGTERM handler (here a callback the loop was asked to run, as
+    loop.add_signal_handler does) must still run at the next tick, or the daemon cannot
+    be stopped while it is overloaded."""
+
+    async def main() -> tuple[int, int]:
+        ticker = RealtimeTicker(PERIOD, late_tolerance_ns=2_000_000)
+        stopped = asyncio.Event()
+        asked_at = -1
+        for k in range(40):
+            tick = await ticker.next_tick()
+            if stopped.is_set():
+                return asked_at, k
+            assert k < 5 or tick.missed_slots or tick.lateness_ns > 0
+            time.sleep(0.015)  # 15 ms of work per 10 ms slot: always behind
+            if k == 5:
+                asked_at = k
+                asyncio.get_running_loop().call_soon(stopped.set)
+        return asked_at, -1
+
+    asked, seen = asyncio.run(main())
+    assert seen == asked + 1  # at the very next tick
+
+
 def test_replay_ticker_gaps_become_missed_slots() -> None:
     times = [0, PERIOD, 2 * PERIOD, 5 * PERIOD, 6 * PERIOD]
     ticker = ReplayTicker(times, PERIOD)
