@@ -23,8 +23,10 @@ from dataclasses import dataclass, field
 
 from hal.clock import monotonic_ns
 
-MAX_RECORDED_MISSED = 100_000
-"""missed slot indices kept in :attr:`TickStats.missed_indices` (all are counted)"""
+MAX_RECORDED_MISSED = 1000
+"""missed slot indices kept in :attr:`TickStats.missed_indices`, the first ones (all are
+counted; each missed slot is also in its tick's /daq/timing ``missed_slots``): the summary
+shows 1000 at most, and 100 000 kept up to 3.6 MiB on an overloaded robot"""
 
 
 @dataclass(frozen=True, slots=True)

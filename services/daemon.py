@@ -982,7 +982,7 @@ class Daemon:
         if self.ticker is not None:
             st = self.ticker.stats
             s.ticks, s.late, s.missed = st.ticks, st.late, st.missed
-            s.missed_indices = list(st.missed_indices[:1000])
+            s.missed_indices = list(st.missed_indices)
         h = self.histogram
         s.lateness_p50_ms = h.percentile_ns(50) / 1e6
         s.lateness_p99_ms = h.percentile_ns(99) / 1e6

@@ -178,3 +178,15 @@ def test_invalid_and_stale_samples_reach_fusion_as_invalid() -> None:
     assert any("yaw_rate (gyro_z) invalid: stale" in d for d in diagnostics)
     assert any("yaw_rate (gyro_z) recovered" in d for d in diagnostics)
     assert pipeline.stats.sensor_faults == 1
+
+
+def test_missed_slot_indices_kept_are_bounded_and_every_one_counted() -> None:
+    from daq.sampler import MAX_RECORDED_MISSED, Tick, TickStats
+
+    stats = TickStats()
+    for k in range(3):  # three stalls of 600 slots each
+        missed = tuple(range(k * 1000, k * 1000 + 600))
+        stats.record(Tick(k * 1000 + 600, 0, 0, 0, 0, missed, True))
+    assert stats.missed == 1800  # counted, every one
+    assert len(stats.missed_indices) == MAX_RECORDED_MISSED == 1000  # kept: the first
+    assert stats.missed_indices[:600] == list(range(600))
