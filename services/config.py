@@ -354,8 +354,9 @@ class McapConfig(BaseModel):
         le=525_600.0,
         allow_inf_nan=False,
         description="start a new file after this long, minutes; 0.6 s..1 year. An open "
-        "file's summary (one chunk index per flush, ~1.5 KiB) stays in memory until it "
-        "closes: 10 minutes at 2 flushes/s hold 1.8 MiB, an hour 10.5 MiB",
+        "file's summary (one chunk index per flush, ~2.0 KiB with the message indexes "
+        "of 19 channels) stays in memory until it closes: 10 minutes at 2 flushes/s hold "
+        "2.4 MiB, an hour 14 MiB (bench.memtrace)",
     )
     flush_interval_s: float = Field(
         default=0.5,
