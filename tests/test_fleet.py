@@ -316,7 +316,9 @@ def test_robot_id_defaults_to_the_host(tmp_path: Path) -> None:
 
 def _synthetic_table(path: Path, *, wear_per_day: float) -> Path:
     """Three robots x 14 daily logs: each estimate the truth plus noise at its sigma;
-    ``wear`` loses ``wear_per_day`` of right wheel scale a day; ``shaky``'s gyro bias
+    ``wear``'s right tyre loses radius, its wheel scale (reading error) rising by
+    ``wear_per_day`` a day (each wheel's estimate independent here, unlike the filter's
+    split: tests/test_fleet_simulated.py); ``shaky``'s gyro bias
     scatters at 5x its sigma run to run (a turn-on bias), with no trend."""
     rng = random.Random(5)
     t0 = datetime(2026, 11, 1, 8, 0, tzinfo=UTC)
@@ -337,7 +339,7 @@ def _synthetic_table(path: Path, *, wear_per_day: float) -> Path:
             ):
                 value = rng.gauss(0.0, sigma)
                 if robot == "wear" and name == "wheel_scale_right":
-                    value -= wear_per_day * day
+                    value += wear_per_day * day
                 if robot == "shaky" and name == "gyro_bias_rps":
                     value = rng.gauss(0.0, 5 * sigma)
                 row[f"est_{name}"] = value
@@ -358,13 +360,16 @@ def test_report_flags_the_worn_wheel_and_nothing_else(
     tests = pd.read_csv(out / "drift.csv")
     assert len(tests) == 12
     flagged = tests[tests["flagged"]]
+    # one tyre wearing moves the wheels' difference by its drift and their mean by half
     assert list(zip(flagged["robot_id"], flagged["parameter"], strict=True)) == [
-        ("wear", "wheel_scale_right")
+        ("wear", "wheel_scale_difference"),
+        ("wear", "wheel_scale_mean"),
     ]
-    slope = float(flagged["slope_per_day"].iloc[0])
-    se = float(flagged["slope_se_per_day"].iloc[0])
-    assert abs(slope + 2e-4) < 4 * se and se < 2e-5  # the drift per day, with its error
-    assert "wear" in text and "wheel_scale_right" in text
+    diff, mean = flagged.to_dict("records")
+    assert abs(diff["slope_per_day"] - 2e-4) < 4 * diff["slope_se_per_day"] < 1e-4
+    assert abs(mean["slope_per_day"] - 1e-4) < 4 * mean["slope_se_per_day"] < 5e-5
+    assert diff["reading"].startswith("right tyre losing radius")
+    assert "wear" in text and "right tyre losing radius" in text
     shaky = tests[(tests["robot_id"] == "shaky") & (tests["parameter"] == "gyro_bias_rps")]
     assert shaky["birge_ratio"].iloc[0] > 2 and shaky["test"].iloc[0] == "t(12)"
     for robot in ("steady", "wear", "shaky"):

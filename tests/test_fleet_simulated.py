@@ -90,12 +90,13 @@ def test_report_flags_the_worn_tyre_and_no_other_robot(
     so the smallest visible wear is ~0.09 mm a day; 0.2 mm a day (6.1e-3 a day of true
     scale) is plainly above it (z ~ 7) without being a toy.
 
-    What the filter sees, and the report therefore says: the wheels' *difference* is
+    What the filter sees, and the report therefore tests: the wheels' *difference* is
     observed by the gyro and follows the truth; their common mode only weakly (the turns'
     lateral acceleration). Once the tyres differ by more than ~1 % (day 2 here) the
-    filter splits the difference between the wheels, so sim-01's left wheel scale drifts
-    too, the other way and less: it may be flagged, with a negative drift. That is the
-    filter's attribution, not a false alarm of the trend test; no other robot is flagged.
+    filter splits the difference between the wheels (the right picks up ~55 % of the
+    drift, the left the rest the other way), which is why the report tests the
+    difference and the mean, and names the tyre from the difference's sign (a tyre loses
+    radius; services.fleet.report.DRIFT_PARAMETERS).
     """
     out = fleet["root"] / "report"
     assert cli.main(["fleet", "report", str(fleet["table"]), "--out", str(out)]) == 0
@@ -103,17 +104,15 @@ def test_report_flags_the_worn_tyre_and_no_other_robot(
     assert f"{ROBOTS} robots, {ROBOTS * DAYS} audited logs, 12 trend tests" in text
     tests = pd.read_csv(out / "drift.csv")
     flagged = tests[tests["flagged"]]
-    assert set(flagged["robot_id"]) == {WORN}, flagged
-    per = {t["parameter"]: t for t in tests.to_dict("records") if t["robot_id"] == WORN}
-    right = per["wheel_scale_right"]
+    assert list(zip(flagged["robot_id"], flagged["parameter"], strict=True)) == [
+        (WORN, "wheel_scale_difference")
+    ], flagged
+    (found,) = flagged.to_dict("records")
     radius0 = fleet["truth"]["robots"][1]["wheel_radius_right_m"]
     true_slope = NOMINAL_RADIUS_M * WEAR_MM_PER_DAY * 1e-3 / radius0**2  # d(r_nom / r)/day
-    assert right["flagged"] and right["slope_per_day"] > 0
-    assert 0.25 * true_slope < right["slope_per_day"] < 1.25 * true_slope, right
-    left = per["wheel_scale_left"]
-    assert not left["flagged"] or -right["slope_per_day"] < left["slope_per_day"] < 0, left
-    assert set(flagged["parameter"]) <= {"wheel_scale_right", "wheel_scale_left"}
-    assert WORN in text and "wheel_scale_right" in text
+    assert 0.8 * true_slope < found["slope_per_day"] < 1.25 * true_slope, found
+    assert found["reading"].startswith("right tyre losing radius")
+    assert WORN in text and "right tyre losing radius" in text
     for robot in ("sim-00", "sim-01", "sim-02"):
         assert (out / f"{robot}.png").stat().st_size > 10_000
 

@@ -32,12 +32,28 @@ from services.fleet.errors import FleetError, FleetOutputError
 from services.fleet.table import read_table
 
 DRIFT_PARAMETERS: tuple[str, ...] = (
-    "wheel_scale_left",
-    "wheel_scale_right",
+    "wheel_scale_difference",
+    "wheel_scale_mean",
     "track_correction_m",
     "gyro_bias_rps",
 )
-"""the sensor errors a trend is tested for (columns ``est_NAME`` and ``est_NAME_sigma``)"""
+"""the sensor errors a trend is tested for: columns ``est_NAME`` and ``est_NAME_sigma``,
+or for the wheels :data:`WHEEL_PAIR` of them.
+
+The wheels are tested as their difference (right - left) and their mean, not one by one:
+the filter observes the difference well (it turns the wheels' heading against the gyro's)
+and the mean (the common scale) only weakly, so when one tyre wears it splits the
+difference between the two wheels, and the other wheel's scale drifts the other way
+(tests/test_fleet_simulated.py: the right picks up ~55 % of the drift, the left the rest
+with the opposite sign). Which tyre it is follows from the difference's sign and what a
+tyre does: it loses radius, it does not grow, and a wheel scale (its reading less the
+ground's, ``r_nominal / r - 1``) rises as it does. So a rising difference is the right
+tyre wearing, a falling one the left (:func:`reading`). Without the two estimates'
+covariance in the table, each log's sigma of the difference is
+``sqrt(sigma_l^2 + sigma_r^2)`` and of the mean half that: the bound for uncorrelated
+estimates. Where the logs scatter more than that, the Birge ratio widens the slope's
+error to their scatter (a t-test); where less, the test is conservative."""
+WHEEL_PAIR = ("wheel_scale_left", "wheel_scale_right")
 ALPHA = 0.01
 """the family-wise significance of the drift table"""
 MIN_LOGS = 3
@@ -62,6 +78,8 @@ class Trend:
     first_value: float
     last_value: float
     flagged: bool = False
+    reading: str = ""
+    """what a flagged drift means (:func:`reading`), empty when not flagged"""
 
 
 def weighted_trend(
@@ -124,19 +142,55 @@ def series_of(table: Any, parameters: Sequence[str]) -> dict[str, dict[str, Seri
         robot, start = r["robot_id"], r["start_utc"]
         per = out.setdefault(robot, {})
         for p in parameters:
-            value_col, sigma_col = f"est_{p}", f"est_{p}_sigma"
-            if value_col not in cols or sigma_col not in cols:
-                continue
-            value, sigma = r.get(value_col), r.get(sigma_col)
-            if value is None or sigma is None or not math.isfinite(value):
-                continue
-            if not (math.isfinite(sigma) and sigma > 0):
+            estimate = _estimate(r, p, cols)
+            if estimate is None:
                 continue
             s = per.setdefault(p, Series(robot, p))
             s.times.append(start)
-            s.values.append(float(value))
-            s.sigmas.append(float(sigma))
+            s.values.append(estimate[0])
+            s.sigmas.append(estimate[1])
     return out
+
+
+def _estimate(row: dict[str, Any], parameter: str, cols: set[str]) -> tuple[float, float] | None:
+    """(value, 1 sigma) of ``parameter`` in one row, None if missing or not finite; the
+    wheels' difference and mean from :data:`WHEEL_PAIR`."""
+    if parameter in ("wheel_scale_difference", "wheel_scale_mean"):
+        left, right = (_estimate(row, name, cols) for name in WHEEL_PAIR)
+        if left is None or right is None:
+            return None
+        spread = math.hypot(left[1], right[1])
+        if parameter == "wheel_scale_difference":
+            return right[0] - left[0], spread
+        return 0.5 * (right[0] + left[0]), 0.5 * spread
+    value_col, sigma_col = f"est_{parameter}", f"est_{parameter}_sigma"
+    if value_col not in cols or sigma_col not in cols:
+        return None
+    value, sigma = row.get(value_col), row.get(sigma_col)
+    if value is None or sigma is None or not math.isfinite(value):
+        return None
+    if not (math.isfinite(sigma) and sigma > 0):
+        return None
+    return float(value), float(sigma)
+
+
+def reading(parameter: str, slope_per_day: float) -> str:
+    """What a flagged drift means on the robot, in words (see :data:`DRIFT_PARAMETERS`)."""
+    rising = slope_per_day > 0
+    if parameter == "wheel_scale_difference":
+        side = "right" if rising else "left"
+        return f"{side} tyre losing radius (its wheel reads ever more than the other)"
+    if parameter == "wheel_scale_mean":
+        return (
+            "the wheels read ever more on average: tyres losing radius (one or both)"
+            if rising
+            else "the wheels read ever less on average: tyres gaining radius (pressure?)"
+        )
+    if parameter == "track_correction_m":
+        return "effective track " + ("widening" if rising else "narrowing")
+    if parameter == "gyro_bias_rps":
+        return "gyro bias walking " + ("up" if rising else "down")
+    return ""
 
 
 def trends(series: dict[str, dict[str, Series]], alpha: float = ALPHA) -> list[Trend]:
@@ -170,6 +224,7 @@ def trends(series: dict[str, dict[str, Series]], alpha: float = ALPHA) -> list[T
             )
     for tr in found:
         tr.flagged = tr.p_value < alpha / len(found)
+        tr.reading = reading(tr.parameter, tr.slope_per_day) if tr.flagged else ""
     return found
 
 
@@ -252,14 +307,14 @@ class ReportResult:
         ]
         if self.flagged:
             lines.append(
-                f"  {'robot':<20} {'parameter':<20} {'logs':>5} {'days':>6} "
-                f"{'drift per day':>14} {'+- 1 se':>10} {'test':>6} {'p':>9}"
+                f"  {'robot':<20} {'parameter':<22} {'logs':>5} {'days':>6} "
+                f"{'drift per day':>14} {'+- 1 se':>10} {'test':>6} {'p':>9}  reading"
             )
             for t in self.flagged:
                 lines.append(
-                    f"  {t.robot_id:<20} {t.parameter:<20} {t.n_logs:>5} {t.days:>6.1f} "
+                    f"  {t.robot_id:<20} {t.parameter:<22} {t.n_logs:>5} {t.days:>6.1f} "
                     f"{t.slope_per_day:>14.4g} {t.slope_se_per_day:>10.2g} {t.test:>6} "
-                    f"{t.p_value:>9.2g}"
+                    f"{t.p_value:>9.2g}  {t.reading}"
                 )
         else:
             lines.append("  no drift beyond the significance")
