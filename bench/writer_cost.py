@@ -174,7 +174,11 @@ def _report(r: dict[str, Any]) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m bench.writer_cost", description=__doc__)
+    parser = argparse.ArgumentParser(
+        prog="python -m bench.writer_cost",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     parser.add_argument("--seconds", type=float, default=30.0, help="simulated seconds of ticks")
     parser.add_argument("--reps", type=int, default=5)
     parser.add_argument("--json", metavar="PATH", default=None)
