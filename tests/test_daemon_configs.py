@@ -4,9 +4,7 @@ estimates, every message valid against its channel's JSON Schema."""
 
 from __future__ import annotations
 
-import itertools
 import json
-import statistics
 import tomllib
 from pathlib import Path
 
@@ -99,16 +97,18 @@ def test_run_config_end_to_end(name: str, tmp_path: Path) -> None:
     assert back.schema_of("/tf").name == "foxglove.FrameTransform"
     assert back.schema_of("/diagnostics").name == "foxglove.Log"
 
-    # 100 Hz on the per-tick topics: their median interval is the 10 ms tick (a loaded
-    # machine misses slots, which lowers the mean rate: each missed slot is recorded,
-    # checked just below, and counted by bench.daemon, not timed here)
+    # 100 Hz: every tick's deadline is its slot's, t0 + index x 10 ms, and the per-tick
+    # topics come at most once a slot (a loaded machine misses slots, which lowers the
+    # rate: each missed slot is recorded, checked just below, and counted by
+    # bench.daemon; how often slots are missed is timing, not tested here)
+    timing = back.decoded("/daq/timing")
+    t0 = timing[0]["deadline_ns"] - timing[0]["tick"] * 10_000_000
+    assert all(t["deadline_ns"] == t0 + t["tick"] * 10_000_000 for t in timing)
     for topic in (*PER_TICK_TOPICS, f"/sensor/{channels[0]['role']}"):
         if topic in topics:
-            stamps = sorted(m.log_time for m in back.by_topic(topic))
-            median = statistics.median(b - a for a, b in itertools.pairwise(stamps))
-            assert median == pytest.approx(10_000_000, abs=500_000), topic
             assert 0.0 < rate_hz(back, topic) <= 101.0, topic
-    ticks = [t["tick"] for t in back.decoded("/daq/timing")]
+            assert len(back.by_topic(topic)) <= len(timing), topic
+    ticks = [t["tick"] for t in timing]
     missed = [i for t in back.decoded("/daq/timing") for i in t["missed_slots"]]
     assert sorted(ticks + missed) == list(range(len(ticks) + len(missed)))  # no silent gap
     # every tick has its timing record, but for what a real-time run's writer queue

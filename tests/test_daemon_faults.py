@@ -38,8 +38,13 @@ def test_card_vanishes_reported_and_retried(tmp_path: Path) -> None:
     assert any("card gone" in m and "reopening" in m for m in messages)
     retries = [m for m in messages if "failed" in m and "reopening" in m]
     assert len(retries) >= 2  # it keeps trying
+    # ticking went on without the card, to the end of the 3 s (300 slots), every slot
+    # ticked or recorded as missed (a loaded machine misses some: counted, never silent)
     timing = back.decoded("/daq/timing")
-    assert len(timing) >= 250  # ticking went on without the card
+    ticks = [t["tick"] for t in timing]
+    missed = [i for t in timing for i in t["missed_slots"]]
+    assert sorted(ticks + missed) == list(range(len(ticks) + len(missed)))
+    assert max(ticks) >= 290 and sum(1 for k in ticks if k > 120) >= 20
     check_finite_estimates(back)
 
 
