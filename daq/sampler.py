@@ -65,15 +65,19 @@ class TickStats:
         self.ticks += 1
         if tick.late:
             self.late += 1
-        if tick.missed_slots:
-            self.missed += len(tick.missed_slots)
-            room = MAX_RECORDED_MISSED - len(self.missed_indices)
-            if room > 0:
-                self.missed_indices.extend(tick.missed_slots[:room])
+        self.record_missed(tick.missed_slots)
         if tick.lateness_ns > self.max_lateness_ns:
             self.max_lateness_ns = tick.lateness_ns
         if tick.stall_ns > self.max_stall_ns:
             self.max_stall_ns = tick.stall_ns
+
+    def record_missed(self, slots: tuple[int, ...]) -> None:
+        """Slots that passed without a tick (counted; the first ones kept)."""
+        if slots:
+            self.missed += len(slots)
+            room = MAX_RECORDED_MISSED - len(self.missed_indices)
+            if room > 0:
+                self.missed_indices.extend(slots[:room])
 
 
 class RealtimeTicker:
@@ -84,6 +88,9 @@ class RealtimeTicker:
     t0_ns: deadline of slot 0 (default: one period after the first :meth:`next_tick`).
     fine_margin_ns: the last stretch before a deadline is slept with ``time.sleep``
         (nanosleep) rather than asyncio, whose timer has 1 ms granularity.
+    end_index: the run's slots are 0 .. end_index - 1 (a ``--duration``); a wake after
+        the last one returns a Tick with index ``end_index`` that is not counted as a
+        tick (its missed slots up to the end are).
     """
 
     def __init__(
@@ -92,9 +99,12 @@ class RealtimeTicker:
         late_tolerance_ns: int,
         t0_ns: int | None = None,
         fine_margin_ns: int = 1_500_000,
+        end_index: int | None = None,
     ) -> None:
         if period_ns <= 0:
             raise ValueError(f"period_ns must be > 0, got {period_ns}")
+        self.end_index = end_index
+        """the run's slots are 0 .. end_index - 1 (None: no end); see :meth:`next_tick`"""
         self.period_ns = period_ns
         self.late_tolerance_ns = late_tolerance_ns
         self.t0_ns = t0_ns
@@ -133,6 +143,15 @@ class RealtimeTicker:
             now = monotonic_ns()
         # the newest slot whose deadline has passed
         index = max(due, (now - self.t0_ns) // self.period_ns)
+        end = self.end_index
+        if end is not None and index >= end:
+            # woke after the run's last slot: the slots up to the end were missed, and
+            # this wake is no tick (nothing is sampled: the summary and /daq/timing agree)
+            missed = tuple(range(due, end))
+            self._next_index = end
+            self.stats.record_missed(missed)
+            return Tick(end, self.deadline(end), now, now - self.deadline(end),
+                        now - self.deadline(due), missed, True)  # fmt: skip
         missed = tuple(range(due, index))
         deadline = self.deadline(index)
         lateness = now - deadline

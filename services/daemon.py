@@ -782,14 +782,16 @@ class Daemon:
                 count = round(cfg.daq.duration_s * cfg.daq.rate_hz)
                 times = uniform_times(t0, self.period_ns, count)
             ticker = ReplayTicker(times, self.period_ns)
-        else:
-            ticker = RealtimeTicker(self.period_ns, round(cfg.daq.late_tolerance_ms * 1e6))
-        self.ticker = ticker
-        sink = self.sink
-        assert sink is not None
         n_ticks = (
             None if cfg.daq.duration_s is None else round(cfg.daq.duration_s * cfg.daq.rate_hz)
         )
+        if not offline:
+            ticker = RealtimeTicker(
+                self.period_ns, round(cfg.daq.late_tolerance_ms * 1e6), end_index=n_ticks
+            )
+        self.ticker = ticker
+        sink = self.sink
+        assert sink is not None
         notifier = self.notifier
         wd_interval_ns = (
             None

@@ -190,3 +190,25 @@ def test_missed_slot_indices_kept_are_bounded_and_every_one_counted() -> None:
     assert stats.missed == 1800  # counted, every one
     assert len(stats.missed_indices) == MAX_RECORDED_MISSED == 1000  # kept: the first
     assert stats.missed_indices[:600] == list(range(600))
+
+
+def test_a_wake_after_the_last_slot_is_no_tick() -> None:
+    """A run of 5 slots whose sampler sleeps through the end (a loaded machine): the late
+    wake is not counted as a tick, the slots it slept through are missed, and ticks plus
+    missed slots are the run's slots, as the summary and /daq/timing must agree."""
+
+    async def main() -> tuple[list[int], RealtimeTicker]:
+        ticker = RealtimeTicker(PERIOD, late_tolerance_ns=2_000_000, end_index=5)
+        indices = []
+        while True:
+            tick = await ticker.next_tick()
+            if tick.index >= 5:
+                return indices, ticker
+            indices.append(tick.index)
+            if tick.index == 2:
+                time.sleep(0.05)  # stalled past slots 3, 4 and beyond the end
+
+    indices, ticker = asyncio.run(main())
+    assert indices == [0, 1, 2] and ticker.stats.ticks == 3
+    assert ticker.stats.missed == 2 and ticker.stats.missed_indices == [3, 4]
+    assert ticker.next_index == 5
