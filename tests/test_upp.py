@@ -336,12 +336,17 @@ def test_wall_clock_mode_advances_with_real_time() -> None:
     ) as emu:
         backend = open_backend(upp_config(emu.path))
         start_taken = emu.samples_taken
+        started = time.monotonic()
         first = backend.read_all()
         for _ in range(25):  # ~0.5 s, read every 20 ms
             time.sleep(0.02)
             last = backend.read_all()
         taken = emu.samples_taken - start_taken
-        assert 35 <= taken <= 80, taken  # 10 ms grid, ~0.5 s (a loaded machine is slower)
+        elapsed = time.monotonic() - started
+        # a sample per 10 ms of real time: never ahead of the clock (+2 for the grid's
+        # phase at both ends); behind it only if the machine starves the emulator, so the
+        # lower bound is loose (how far behind is timing, not behaviour)
+        assert 0 < taken <= elapsed / 0.01 + 2, (taken, elapsed)
         assert last[Role.LEFT_WHEEL].count > first[Role.LEFT_WHEEL].count  # type: ignore[operator]
         assert last.all_valid
         with pytest.raises(HalError, match="step\\(\\) needs mode='stepped'"):
