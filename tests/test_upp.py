@@ -307,7 +307,9 @@ def test_counter_glitch_one_sample_then_counting_continues() -> None:
 
 def test_vanished_card_raises_device_lost() -> None:
     with emulator("--vanish-at", "5") as emu:
-        backend = open_backend(upp_config(emu.path, latch_timeout_s=0.002))
+        # a latch timeout a loaded machine's emulator process can meet (2 ms missed it
+        # under stress-ng --cpu 2); the vanished card is told by its ID register
+        backend = open_backend(upp_config(emu.path, latch_timeout_s=0.25))
         emu.step()
         assert backend.read_all().all_valid
         emu.step(5)
