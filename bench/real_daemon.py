@@ -470,10 +470,9 @@ def _text(check: dict[str, Any]) -> str:
 
 
 def _parser() -> argparse.ArgumentParser:
-    head, _, body = (__doc__ or "").partition("\n")
     p = argparse.ArgumentParser(
         prog="python -m bench.real_daemon",
-        description=head + "\n" + body,
+        description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("log", metavar="LOG.mcap", nargs="?", help="a posd MCAP log to check")

@@ -291,10 +291,9 @@ def read_track(path: str | Path, topic: str) -> Track:
 
 
 def _parser() -> argparse.ArgumentParser:
-    head, _, body = (__doc__ or "").partition("\n")
     p = argparse.ArgumentParser(
         prog="python -m bench.trajectory_metrics",
-        description=head + "\n" + body,
+        description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("estimate", metavar="ESTIMATE", help="MCAP log, TUM file or posd's pose CSV")
