@@ -13,8 +13,9 @@ over the repetitions, the machine is shared):
   ``Writer.flush`` (chunk close, message indexes, compression ``c``): what the library
   costs whoever calls it;
 - ``posd_<c>``: :class:`daq.mcap_writer.McapLogWriter` ``write_many`` and ``flush`` (encoding,
-  the rewrite buffer of the removed-file check, the ``fstat``/``stat`` check at each
-  flush), with ``posd_<c>_flush`` its flushes alone;
+  foxglove-sdk's MCAP sink, the ``fstat``/``stat`` check at each flush), with
+  ``posd_<c>_flush`` its flushes alone (the SDK compresses as messages arrive, so the
+  flush is cheap and the compression is in the per-message part);
 - ``zstd_chunk_us`` / ``lz4_chunk_us``: compressing one 50-tick chunk's bytes, and the file
   bytes per second each compression gives.
 

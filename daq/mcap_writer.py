@@ -3,17 +3,26 @@
 It knows no schemas: a channel is a topic plus an *encoder* passed in (any object with
 ``schema_name``, ``schema_encoding``, ``schema_data``, ``message_encoding`` and
 ``encode(message) -> bytes``, see :class:`Encoder`). Timestamps are integer nanoseconds:
-``log_time`` is given by the caller (acquisition time), ``publish_time`` is taken when the
-message is written.
+``log_time`` is given by the caller (acquisition time); ``publish_time`` is the same (the
+SDK's rule; posd's readers use ``log_time`` only).
 
-Durability: chunks are zstd-compressed and closed (``mcap.writer.Writer.flush()`` ends the
+The MCAP records are written by foxglove-sdk's MCAP sink (Rust, through its public Python
+API: ``foxglove.open_mcap`` on a file object of ours, ``foxglove.Channel.log``), not by
+``mcap.writer.Writer``: on the daemon's own records (``bench.writer_cost``, 19 messages a
+tick) mcap's pure-Python writer costs 77 us of CPU per tick before posd does anything,
+the SDK ~17 us with the compression. The same SDK already serves the live view. The files
+are plain MCAP, read back by the ``mcap`` reader like any other.
+
+Durability: chunks are zstd-compressed and closed (the SDK writer's ``flush()`` ends the
 chunk in progress and flushes the stream) at least every ``flush_interval_s``, so after a
 ``kill -9`` everything up to the last flush reads back with mcap's stream reader. A clean
 :meth:`McapLogWriter.close` writes the summary section and indexes.
 
 Rotation: a new file starts when the current one reaches ``rotate_bytes`` or has been open
-``rotate_seconds``; every file repeats the schemas, channels and metadata, so each one is
-self-contained. File names never collide with an existing file (nothing is overwritten).
+``rotate_seconds``; every file holds the metadata and, before a topic's first message in
+it, that topic's schema and channel, so each one is self-contained (a topic with no
+message in a file has no channel in it: the SDK writes channels as they are used). File
+names never collide with an existing file (nothing is overwritten).
 
 Files are created with mode 0640 and the directories the writer makes with 0750, whatever
 the process umask (:data:`FILE_MODE`, :data:`DIR_MODE`).
@@ -28,8 +37,12 @@ flush that found it in place are written again into the new file, so nothing log
 after the removal is lost. They are read back from the unlinked file itself (it stays
 readable through the open descriptor: files are opened read-write), from the position of
 the last good check on, with mcap's stream reader; no copy of them is kept meanwhile
-(keeping every message's bytes for 0.5 s cost the writer ~15 % of its time). If no new
-file can be made, the usual retry every ``retry_interval_s`` applies.
+(keeping every message's bytes for 0.5 s cost the writer ~15 % of its time). Their channel
+ids are the file's own: the SDK numbers a file's channels 1, 2, ... in the order of their
+first message in it, which the writer notes per file; every Channel record read back is
+checked against that, and on any mismatch nothing is rewritten and the loss is reported
+(never a message under the wrong topic). If no new file can be made, the usual retry
+every ``retry_interval_s`` applies.
 """
 
 from __future__ import annotations
@@ -48,7 +61,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, Any, Protocol, cast
 
-from mcap.writer import CompressionType, Writer
+import foxglove
+from foxglove.mcap import MCAPCompression, MCAPWriteOptions, MCAPWriter
 
 log = logging.getLogger(__name__)
 
@@ -156,48 +170,84 @@ class _Channel:
     topic: str
     encoder: Encoder
     metadata: dict[str, str]
-    channel_id: int = 0  # in the current file
+    sdk: Any
+    """its ``foxglove.Channel`` in the writer's SDK context (lives across files)"""
+    log: Callable[[bytes, int], None]
+    """``sdk.base.log(data, log_time_ns)``: the native channel's ``log``, what the Python
+    wrapper calls after its type checks (19 messages: 9.5 us a tick, 16.8 through the
+    wrapper)"""
 
 
-@dataclass
-class _OpenFile:
-    path: Path
-    stream: Any
-    writer: Writer
-    opened_monotonic: float
-    schema_ids: dict[str, int] = field(default_factory=dict)
-    flushed: bool = False
-    """a flush succeeded: the file holds records that read back"""
-    identity: tuple[int, int] = (0, 0)
-    """(st_dev, st_ino) of the open file, from ``os.fstat`` at open"""
+class _TrackedFile:
+    """An open file as the SDK's MCAP writer and the rotation check see it.
 
+    The position is counted, not asked of the OS: the SDK asks it (``seek(0, 1)``) around
+    every record it writes, and ``tell`` of a file is a system call that gives up the GIL.
+    The first OSError of a write, seek or flush is kept in :attr:`error`: the SDK turns it
+    into an error of its own, or only logs it when a chunk fills inside ``Channel.log``, so
+    the writer looks here after every batch."""
 
-class _CountingStream:
-    """An open file as mcap's Writer and the rotation check see it: its position is
-    counted, not asked of the OS (``tell`` of a file is a system call, made once per
-    chunk by mcap and once per batch by the rotation check, that gives up the GIL)."""
-
-    __slots__ = ("_position", "_raw")
+    __slots__ = ("_position", "_raw", "end", "error")
 
     def __init__(self, raw: Any) -> None:
         self._raw = raw
         self._position = 0
+        self.end = 0
+        """bytes in the file (the largest position written)"""
+        self.error: OSError | None = None
 
     def write(self, data: bytes) -> int:
-        self._position += len(data)
-        return int(self._raw.write(data))
+        try:
+            n = int(self._raw.write(data))
+        except OSError as exc:
+            self.error = self.error or exc
+            raise
+        self._position += n
+        if self._position > self.end:
+            self.end = self._position
+        return n
+
+    def seek(self, offset: int, whence: int = os.SEEK_SET) -> int:
+        if whence == os.SEEK_CUR and offset == 0:
+            return self._position
+        try:
+            self._position = int(self._raw.seek(offset, whence))
+        except OSError as exc:
+            self.error = self.error or exc
+            raise
+        return self._position
 
     def tell(self) -> int:
         return self._position
 
     def flush(self) -> None:
-        self._raw.flush()
+        try:
+            self._raw.flush()
+        except OSError as exc:
+            self.error = self.error or exc
+            raise
 
     def fileno(self) -> int:
         return int(self._raw.fileno())
 
     def close(self) -> None:
         self._raw.close()
+
+
+@dataclass
+class _OpenFile:
+    path: Path
+    stream: _TrackedFile
+    sink: MCAPWriter
+    opened_monotonic: float
+    channel_ids: dict[str, int] = field(default_factory=dict)
+    """topic -> its channel id in this file (the SDK's: 1, 2, ... by first message)"""
+    flushed: bool = False
+    """a flush succeeded: the file holds records that read back"""
+    identity: tuple[int, int] = (0, 0)
+    """(st_dev, st_ino) of the open file, from ``os.fstat`` at open"""
+    since_flush: int = 0
+    """messages logged into the chunk in progress (lost with it on an I/O error)"""
 
 
 class McapLogWriter:
@@ -207,18 +257,22 @@ class McapLogWriter:
 
     out_dir: directory for the files (created if needed).
     prefix: file names are ``<prefix>-<UTC start>-<seq>.mcap``.
+    file_name: instead, write one file of this name (``posd replay --out``): never rotated,
+        and no second file after an error (:meth:`open` raises FileExistsError).
     rotate_bytes / rotate_seconds: start a new file past this size / age (None: never).
     flush_interval_s: close the chunk in progress and flush at least this often.
     chunk_size: also close a chunk when it grows past this many bytes.
     fsync: ``os.fsync`` after each flush (survives power loss, not only process death).
     metadata: MCAP metadata records (name -> str map) written into every file.
-    publish_clock: publish_time source, integer ns (default ``time.time_ns``).
+    profile: the MCAP header's profile (its ``library`` is the SDK's own name; posd's
+        version is in the ``posd`` metadata).
     encoder_for_topic: resolves a topic first seen in :meth:`write` to its encoder
         (None: such a topic raises :class:`UnknownTopicError`).
     retry_interval_s: after an I/O error, how long to wait before opening a new file.
     on_encoded: called (on the writing thread) with each batch's records as written,
-        ``(topic, log_time_ns, encoded data, publish_time_ns)``: the one encoding shared
-        with another sink (the daemon's live view); it must not block.
+        ``(topic, log_time_ns, encoded data, publish_time_ns)`` (publish = log time):
+        the one encoding shared with another sink (the daemon's live view); it must not
+        block.
     """
 
     def __init__(
@@ -226,6 +280,7 @@ class McapLogWriter:
         out_dir: str | os.PathLike[str],
         *,
         prefix: str = "posd",
+        file_name: str | None = None,
         rotate_bytes: int | None = None,
         rotate_seconds: float | None = None,
         flush_interval_s: float = 0.5,
@@ -233,9 +288,7 @@ class McapLogWriter:
         compression: str = "zstd",
         fsync: bool = False,
         metadata: Mapping[str, Mapping[str, str]] | None = None,
-        publish_clock: Callable[[], int] = time.time_ns,
         profile: str = "",
-        library: str = "posd",
         encoder_for_topic: Callable[[str], Encoder | None] | None = None,
         retry_interval_s: float = 1.0,
         on_encoded: Callable[[list[tuple[str, int, bytes, int]]], None] | None = None,
@@ -243,23 +296,24 @@ class McapLogWriter:
         self.out_dir = Path(out_dir)
         self.on_encoded = on_encoded
         self.prefix = prefix
+        self.file_name = file_name
         self.rotate_bytes = rotate_bytes
         self.rotate_seconds = rotate_seconds
         self.flush_interval_s = flush_interval_s
         self.chunk_size = chunk_size
         try:
-            self._compression = {
-                "zstd": CompressionType.ZSTD,
-                "lz4": CompressionType.LZ4,
-                "none": CompressionType.NONE,
+            self._compression: MCAPCompression | None = {
+                "zstd": MCAPCompression.Zstd,
+                "lz4": MCAPCompression.Lz4,
+                "none": None,
             }[compression]
         except KeyError:
             raise LogWriterError(f"unknown MCAP compression {compression!r}") from None
         self.fsync = fsync
         self.metadata: dict[str, dict[str, str]] = {k: dict(v) for k, v in (metadata or {}).items()}
-        self.publish_clock = publish_clock
         self.profile = profile
-        self.library = library
+        self._context = foxglove.Context()
+        """the SDK context of this writer's channels and its one MCAP sink at a time"""
         self.encoder_for_topic = encoder_for_topic
         self.stats = WriterStats()
         self.files: list[Path] = []
@@ -291,14 +345,23 @@ class McapLogWriter:
                     f"not {encoder.schema_name!r}"
                 )
             return
-        channel = _Channel(topic, encoder, dict(metadata or {}))
-        self._channels[topic] = channel
-        if self._file is not None:
-            self._register(self._file, channel)
+        schema = foxglove.Schema(
+            name=encoder.schema_name, encoding=encoder.schema_encoding, data=encoder.schema_data
+        )
+        sdk = foxglove.Channel(
+            topic,
+            schema=schema,
+            message_encoding=encoder.message_encoding,
+            context=self._context,
+            metadata=dict(metadata or {}),
+        )
+        self._channels[topic] = _Channel(topic, encoder, dict(metadata or {}), sdk, sdk.base.log)
 
-    def channel_encoders(self) -> list[tuple[str, Encoder]]:
-        """(topic, encoder) of every declared channel (to advertise them elsewhere)."""
-        return [(c.topic, c.encoder) for c in self._channels.values()]
+    @property
+    def context(self) -> Any:
+        """The ``foxglove.Context`` of this writer's channels: another sink on it (the
+        live view's server) gets every message the writer logs, the same bytes."""
+        return self._context
 
     # -- files -------------------------------------------------------------------------
 
@@ -314,26 +377,38 @@ class McapLogWriter:
         start = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime())
         while True:
             self._seq += 1
-            path = self.out_dir / f"{self.prefix}-{start}-{self._seq:03d}.mcap"
+            name = self.file_name or f"{self.prefix}-{start}-{self._seq:03d}.mcap"
+            path = self.out_dir / name
             try:
-                stream = _CountingStream(create_exclusive(path))  # never overwrites
+                stream = _TrackedFile(create_exclusive(path))  # never overwrites
                 break
             except FileExistsError:
+                if self.file_name is not None:
+                    raise
                 continue
         try:
             st = os.fstat(stream.fileno())
-            writer = Writer(
-                cast(IO[bytes], stream),  # a file as far as mcap goes: write/tell/flush
-                chunk_size=self.chunk_size,
+            options = MCAPWriteOptions(
                 compression=self._compression,
+                profile=self.profile,
+                chunk_size=self.chunk_size,
+                compression_threads=0,  # compress on this thread: no extra threads
             )
-            writer.start(profile=self.profile, library=self.library)
-            opened = _OpenFile(path, stream, writer, time.monotonic())
+            try:
+                sink = foxglove.open_mcap(
+                    cast(IO[bytes], stream), context=self._context, writer_options=options
+                )
+            except RuntimeError as exc:  # the SDK's error for a failed write
+                raise stream.error or OSError(str(exc)) from None
+            try:
+                for name, data in self.metadata.items():
+                    sink.write_metadata(name, data)
+            except RuntimeError as exc:
+                with contextlib.suppress(RuntimeError):
+                    sink.close()  # off the context, or every message would go to it
+                raise stream.error or OSError(str(exc)) from None
+            opened = _OpenFile(path, stream, sink, time.monotonic())
             opened.identity = (st.st_dev, st.st_ino)
-            for channel in self._channels.values():
-                self._register(opened, channel)
-            for name, data in self.metadata.items():
-                writer.add_metadata(name, data)
         except OSError:
             # the disk is full (or gone) before the header is out: no torn file is left
             with contextlib.suppress(OSError):
@@ -349,33 +424,19 @@ class McapLogWriter:
         log.info("MCAP: writing %s", path)
         return path
 
-    def _register(self, opened: _OpenFile, channel: _Channel) -> None:
-        enc = channel.encoder
-        schema_id = opened.schema_ids.get(enc.schema_name)
-        if schema_id is None:
-            schema_id = opened.writer.register_schema(
-                enc.schema_name, enc.schema_encoding, enc.schema_data
-            )
-            opened.schema_ids[enc.schema_name] = schema_id
-        channel.channel_id = opened.writer.register_channel(
-            channel.topic, enc.message_encoding, schema_id, channel.metadata
-        )
-
     # -- writing -----------------------------------------------------------------------
 
-    def write(
-        self, topic: str, log_time_ns: int, message: Any, publish_time_ns: int | None = None
-    ) -> bool:
+    def write(self, topic: str, log_time_ns: int, message: Any) -> bool:
         """Encode and write one message; True if written. An encoding error or an I/O
         error is counted (and the file closed on I/O errors) instead of raised."""
-        return self.write_many([(topic, log_time_ns, message)], publish_time_ns) == 1
+        return self.write_many([(topic, log_time_ns, message)]) == 1
 
-    def write_many(self, records: Iterable[Record], publish_time_ns: int | None = None) -> int:
-        """Write a batch (one tick's records): one rotation check and one publish_time
-        for the batch, so the per-message cost is encoding and the mcap record. After an
-        I/O error (disk full, directory gone) a new file is tried every
-        ``retry_interval_s``; what arrives meanwhile is counted as lost. Returns the
-        number of messages written."""
+    def write_many(self, records: Iterable[Record]) -> int:
+        """Write a batch (one tick's records): one rotation check for the batch, so the
+        per-message cost is encoding and the SDK's ``log``. After an I/O error (disk
+        full, directory gone) a new file is tried every ``retry_interval_s``; what
+        arrives meanwhile is counted as lost, and so are the messages of the chunk the
+        error broke. Returns the number of messages written."""
         records = records if isinstance(records, list) else list(records)
         stats = self.stats
         if self._file is None and time.monotonic() < self._retry_at:
@@ -392,10 +453,11 @@ class McapLogWriter:
         if opened is None:  # pragma: no cover - the rotation found it removed, no new file
             stats.messages_lost += len(records)
             return 0
-        publish = self.publish_clock() if publish_time_ns is None else publish_time_ns
-        add = opened.writer.add_message
         channels = self._channels
+        ids = opened.channel_ids
+        stream = opened.stream
         done: list[tuple[str, int, bytes, int]] = []
+        left = 0
         for k, (topic, log_time_ns, message) in enumerate(records):
             channel = channels.get(topic) or self._resolve(topic)
             if type(message) is bytes:
@@ -408,17 +470,29 @@ class McapLogWriter:
                     stats.last_error = f"cannot encode a message on {topic}: {exc}"
                     log.warning(stats.last_error)
                     continue
-            try:
-                add(channel.channel_id, log_time_ns, data, publish)
-            except OSError as exc:
-                self._io_failed(exc)
-                stats.messages_lost += len(records) - k
-                break
-            done.append((topic, log_time_ns, data, publish))
+            if topic not in ids:
+                ids[topic] = len(ids) + 1
+            channel.log(data, log_time_ns)
+            done.append((topic, log_time_ns, data, log_time_ns))
+            if stream.error is not None:
+                left = len(records) - k - 1
+                break  # the rest would only be refused (and each refusal printed)
+        opened.since_flush += len(done)
         stats.messages_written += len(done)
+        if stream.error is not None:  # a chunk filled and could not be written
+            stats.messages_lost += left
+            self._chunk_failed(opened)
+            return 0
         if self.on_encoded is not None and done:
             self.on_encoded(done)
         return len(done)
+
+    def _chunk_failed(self, opened: _OpenFile) -> None:
+        """An I/O error broke the chunk in progress: its messages are lost."""
+        lost = opened.since_flush
+        self.stats.messages_written -= lost
+        self.stats.messages_lost += lost
+        self._io_failed(opened.stream.error or OSError("MCAP write failed"))
 
     def _resolve(self, topic: str) -> _Channel:
         encoder = self.encoder_for_topic(topic) if self.encoder_for_topic else None
@@ -435,6 +509,8 @@ class McapLogWriter:
         self.open()
 
     def _rotation_due(self, opened: _OpenFile) -> bool:
+        if self.file_name is not None:
+            return False
         if self.rotate_bytes is not None and opened.stream.tell() >= self.rotate_bytes:
             return True
         return (
@@ -477,7 +553,7 @@ class McapLogWriter:
             links = os.fstat(opened.stream.fileno()).st_nlink
         except (OSError, ValueError):
             links = 0
-        topics = {c.channel_id: c.topic for c in self._channels.values()}
+        topics = {channel_id: topic for topic, channel_id in opened.channel_ids.items()}
         self._drop_file()
         with contextlib.suppress(ValueError):
             self.files.remove(opened.path)
@@ -492,6 +568,8 @@ class McapLogWriter:
                 if not problem
                 else f"unlinked: what it got since its last flush is lost ({problem})"
             )
+            with contextlib.suppress(RuntimeError):
+                opened.sink.close()  # off the context (its summary goes nowhere)
             with contextlib.suppress(OSError, ValueError):
                 opened.stream.close()
         else:
@@ -515,13 +593,15 @@ class McapLogWriter:
         fresh = self._file
         if fresh is None:  # pragma: no cover - open() either sets it or raises
             return
-        try:
-            for topic, log_time_ns, data, publish_ns in pending:
-                channel_id = self._channels[topic].channel_id
-                fresh.writer.add_message(channel_id, log_time_ns, data, publish_ns)
-        except OSError as exc:
-            self._io_failed(exc)
-            self.stats.messages_lost += len(pending)
+        ids = fresh.channel_ids
+        for topic, log_time_ns, data, _publish_ns in pending:
+            if topic not in ids:
+                ids[topic] = len(ids) + 1
+            self._channels[topic].log(data, log_time_ns)
+        fresh.since_flush += len(pending)
+        if fresh.stream.error is not None:
+            self.stats.messages_written += len(pending)  # taken back with the chunk
+            self._chunk_failed(fresh)
             return
         self.stats.messages_rewritten += len(pending)
 
@@ -533,12 +613,12 @@ class McapLogWriter:
         on, as ``(topic, log_time, data, publish_time)``, read through its descriptor
         after closing the chunk in progress; and "" or what made that impossible."""
         from mcap.exceptions import McapError
-        from mcap.records import Message
+        from mcap.records import Channel, Message
         from mcap.stream_reader import StreamReader
 
         try:
-            opened.writer.flush()  # type: ignore[no-untyped-call]
-            end = opened.stream.tell()
+            _sink_call(opened, opened.sink.flush)
+            end = opened.stream.end
             if end - start > _REWRITE_LIMIT_BYTES:
                 return [], f"{end - start} bytes, more than the rewrite limit"
             fd = opened.stream.fileno()
@@ -559,6 +639,11 @@ class McapLogWriter:
                 if isinstance(record, Message) and record.channel_id in topics:
                     topic = topics[record.channel_id]
                     out.append((topic, record.log_time, record.data, record.publish_time))
+                elif isinstance(record, Channel) and topics.get(record.id) != record.topic:
+                    return [], (
+                        f"its channel {record.id} is {record.topic!r}, where the writer "
+                        f"counted {topics.get(record.id)!r}: nothing rewritten"
+                    )
         except (McapError, EOFError, ValueError, struct.error) as exc:
             return out, f"read back {len(out)} messages, then: {exc}"
         return out, ""
@@ -568,15 +653,17 @@ class McapLogWriter:
         self._last_flush = time.monotonic()
         if self._file is None:
             return
+        opened = self._file
         try:
-            self._file.writer.flush()  # type: ignore[no-untyped-call]
+            _sink_call(opened, opened.sink.flush)
             if self.fsync:
-                os.fsync(self._file.stream.fileno())
-            self.stats.current_file_bytes = self._file.stream.tell()
-        except OSError as exc:
-            self._io_failed(exc)
+                os.fsync(opened.stream.fileno())
+            self.stats.current_file_bytes = opened.stream.end
+        except OSError:
+            self._chunk_failed(opened)
             return
-        self._file.flushed = True
+        opened.since_flush = 0
+        opened.flushed = True
         self.stats.flushes += 1
         self._verify_file()
 
@@ -594,18 +681,16 @@ class McapLogWriter:
         """Forget the open file (the caller finishes or closes it); the channels are
         registered again in the next one."""
         opened, self._file = self._file, None
-        for channel in self._channels.values():
-            channel.channel_id = 0
         return opened
 
     def _finish(self, opened: _OpenFile) -> None:
         """Summary section, indexes and footer, then close."""
         try:
-            opened.writer.finish()  # type: ignore[no-untyped-call]
+            _sink_call(opened, opened.sink.close)
             opened.stream.flush()
             if self.fsync:
                 os.fsync(opened.stream.fileno())
-            self.stats.bytes_written += opened.stream.tell()
+            self.stats.bytes_written += opened.stream.end
         finally:
             with contextlib.suppress(OSError, ValueError):
                 opened.stream.close()
@@ -627,6 +712,8 @@ class McapLogWriter:
         log.error(self.stats.last_error)
         opened = self._drop_file()
         if opened is not None:
+            with contextlib.suppress(RuntimeError):
+                opened.sink.close()  # detaches it from the context; fails when broken
             with contextlib.suppress(OSError):
                 opened.stream.close()
             if not opened.flushed:
@@ -646,7 +733,17 @@ class McapLogWriter:
             self._finish_current()
         except OSError as exc:
             self._io_failed(exc)
+        for channel in self._channels.values():
+            channel.sdk.close()
         self._closed = True
+
+
+def _sink_call(opened: _OpenFile, call: Callable[[], None]) -> None:
+    """Run an SDK writer call (flush, close); its failure as the OSError behind it."""
+    try:
+        call()
+    except RuntimeError as exc:  # the SDK's FoxgloveError
+        raise opened.stream.error or OSError(f"MCAP writer: {exc}") from None
 
 
 @dataclass

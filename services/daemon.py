@@ -356,9 +356,7 @@ class Daemon:
             compression=cfg.mcap.compression,
             fsync=cfg.mcap.fsync,
             metadata=self._metadata(backend, wall),
-            publish_clock=lambda: wall.to_wall_ns(monotonic_ns()),
             encoder_for_topic=encoder_for_topic,
-            library=f"posd {software_version()}",
         )
         code_label = getattr(backend, "code_label", "adc")
         has_can = callable(getattr(backend, "drain_frames", None))
@@ -428,7 +426,7 @@ class Daemon:
             return
         live = LiveServer(cfg.host, cfg.port, backlog_messages=cfg.backlog_messages)
         try:
-            live.start(writer.channel_encoders())
+            live.start(context=writer.context)
         except (RuntimeError, OSError) as exc:
             live.stop()
             self._report(

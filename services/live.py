@@ -1,10 +1,13 @@
 """The live view: a Foxglove WebSocket server (``foxglove-sdk``) in the daemon.
 
-It serves the topics of the MCAP file with the same schemas (each channel's
-``schema_name``, ``schema_encoding`` and ``schema_data`` are the MCAP channel's) and the
-same bytes: the MCAP writer thread encodes each record once and hands the encoded batch
-to :meth:`LiveServer.publish` (``McapLogWriter.on_encoded``), which passes the bytes to
-the SDK. Nothing runs on the sampling path.
+It serves the topics of the MCAP file with the same schemas and the same bytes. In the
+daemon the server runs on the MCAP writer's own SDK context (``start(context=
+writer.context)``): the writer's ``foxglove.Channel`` objects are the served channels, and
+each message, encoded once and logged once by the writer thread, goes to the file and to
+the subscribed clients inside the SDK; the writer then hands the batch to
+:meth:`LiveServer.publish` only to count it and broadcast the log time. (Served from a
+context of its own, as ``posd replay --live`` does, :meth:`publish` logs the bytes to the
+server's own channels.) Nothing runs on the sampling path.
 
 Publishing never blocks: the SDK queues each client's messages in its own bounded outbox
 (``live.backlog_messages``) and, when a client stops reading, drops that client's oldest
@@ -112,6 +115,11 @@ class LiveServer:
         self._port = 0
         self._subscribed_event = threading.Event()
         """set once any client subscribed to any channel (:meth:`wait_for_subscriber`)"""
+        self._shared = False
+        """serving another owner's context (the MCAP writer's): its channels, its logging"""
+        self._served_topics: frozenset[str] = frozenset()
+        """topics with a subscriber (shared context: what :meth:`publish` counts)"""
+        self._topic_subscriptions: dict[str, int] = {}
 
     @property
     def port(self) -> int:
@@ -123,9 +131,11 @@ class LiveServer:
         host = f"[{self.host}]" if ":" in self.host else self.host
         return f"ws://{host}:{self.port}"
 
-    def start(self, topics: Iterable[tuple[str, Encoder]] = ()) -> None:
-        """Listen and advertise ``topics``; raises OSError-like ``RuntimeError`` from the
-        SDK (e.g. the port is in use), which the caller reports."""
+    def start(self, topics: Iterable[tuple[str, Encoder]] = (), *, context: Any = None) -> None:
+        """Listen and advertise ``topics`` (own channels), or every channel of ``context``
+        (a ``foxglove.Context`` whose owner logs to it: the MCAP writer's); raises
+        OSError-like ``RuntimeError`` from the SDK (e.g. the port is in use), which the
+        caller reports."""
         self._foxglove = foxglove
         sdk_log = logging.getLogger(_SDK_LOGGER)
         self._tap = _SdkLogTap(self)
@@ -144,7 +154,8 @@ class LiveServer:
         finally:
             if placeholder is not None:
                 root.removeHandler(placeholder)
-        self._context = foxglove.Context()
+        self._shared = context is not None
+        self._context = foxglove.Context() if context is None else context
         for topic, encoder in topics:
             self.add_channel(topic, encoder)
         self._server = foxglove.start_server(
@@ -159,8 +170,9 @@ class LiveServer:
         self._port = int(self._server.port)
 
     def add_channel(self, topic: str, encoder: Encoder) -> None:
-        """Advertise a topic (idempotent) with the MCAP channel's schema."""
-        if topic in self._channels or self._foxglove is None:
+        """Advertise a topic (idempotent) with the MCAP channel's schema (own context
+        only: a shared context's owner makes its channels)."""
+        if topic in self._channels or self._foxglove is None or self._shared:
             return
         fg = self._foxglove
         schema = fg.Schema(
@@ -178,7 +190,16 @@ class LiveServer:
     def publish(self, records: list[tuple[str, int, bytes, int]]) -> None:
         """Hand encoded records ``(topic, log_time_ns, data, publish_time_ns)`` to the
         clients subscribed to their topics (the MCAP writer thread calls this with each
-        batch it wrote). Never blocks."""
+        batch it wrote). Never blocks. On a shared context the SDK has sent them already:
+        they are only counted."""
+        if self._shared:
+            served = self._served_topics
+            if served:
+                n = sum(1 for record in records if record[0] in served)
+                if n and self._server is not None:
+                    self.stats.messages_published += n
+                    self._server.broadcast_time(records[-1][1])
+            return
         channels = self._channels
         n = 0
         last = 0
@@ -249,6 +270,10 @@ class LiveServer:
             else:
                 self._subscribed.pop(channel_id, None)
             self.stats.subscriptions = max(0, self.stats.subscriptions + delta)
+            topics = dict(self._topic_subscriptions)
+            topics[topic] = topics.get(topic, 0) + delta
+            self._topic_subscriptions = {t: n for t, n in topics.items() if n > 0}
+            self._served_topics = frozenset(self._topic_subscriptions)
             self._live = {  # the native channel's log: the Python wrapper costs ~1 us
                 t: ch.base.log
                 for t, ch in self._channels.items()
@@ -273,7 +298,7 @@ class LiveServer:
         elif text.startswith(("Unregistered client", "Disconnecting client", "Dropping client")):
             self._reports.append((logging.INFO, f"live view: {text.lower()}"))
         elif level >= logging.WARNING:
-            self._reports.append((level, f"live view (foxglove-sdk): {text}"))
+            self._reports.append((level, f"foxglove-sdk (MCAP writer, live view): {text}"))
 
 
 class _Listener(ServerListener):

@@ -32,8 +32,7 @@ class CountingEncoder(JsonEncoder):
 
 
 def test_clean_file_has_summary_indexes_and_exact_times(tmp_path: Path) -> None:
-    times = iter(range(10_000, 10_000_000, 10))
-    w = McapLogWriter(tmp_path, publish_clock=lambda: next(times), metadata={"run": {"a": "1"}})
+    w = McapLogWriter(tmp_path, metadata={"run": {"a": "1"}})
     w.add_channel("/count", CountingEncoder())
     w.add_channel("/pose", encoder_for(POSE_IN_FRAME))
     for i in range(500):
@@ -57,7 +56,7 @@ def test_clean_file_has_summary_indexes_and_exact_times(tmp_path: Path) -> None:
         metadata = {m.name: m.metadata for m in reader.iter_metadata()}
     assert [g[3]["i"] for g in got] == list(range(500))
     assert got[1][1] - got[0][1] == 10_000_000  # integer ns preserved exactly
-    assert all(isinstance(g[2], int) and g[2] >= 10_000 for g in got)
+    assert all(g[2] == g[1] for g in got)  # publish_time is the log time (the SDK's rule)
     assert metadata == {"run": {"a": "1"}}
     back = read_tolerant(path)
     assert back.complete and validate_all(back) == 1000

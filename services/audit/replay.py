@@ -517,61 +517,63 @@ class _StateComparison:
 
 
 class _ReplayWriter:
-    """The replayed log: mcap's Writer (zstd chunks) with posd's encoders."""
+    """The replayed log: posd's MCAP writer (:class:`daq.mcap_writer.McapLogWriter`, the
+    daemon's, zstd chunks) on exactly ``path``, one file, each tick's records as one
+    batch; an I/O or encoding error ends the replay (:class:`OutputError`) at the next
+    tick instead of being counted as the daemon does."""
 
     def __init__(self, path: Path, source: McapLog, config: Any, config_source: str) -> None:
         import json
 
-        from mcap.writer import CompressionType, Writer
-
+        from daq.mcap_writer import McapLogWriter
         from services.config import effective_document, to_toml
 
-        try:
-            self._fh = open(path, "xb")  # noqa: SIM115 - closed in close()
-        except FileExistsError:
-            raise OutputError(f"--out {path}: exists already (not overwritten)") from None
-        except OSError as exc:
-            raise OutputError(f"--out {path}: cannot write: {exc.strerror or exc}") from None
-        self.path = path
-        self._writer = Writer(self._fh, compression=CompressionType.ZSTD, chunk_size=1 << 20)
-        self._writer.start(profile="", library="posd replay")
-        self._channels: dict[str, int] = {}
-        self._schemas: dict[str, int] = {}
         md = dict(source.posd_metadata())
         doc = effective_document(config)
         md["config_json"] = json.dumps(doc, sort_keys=True)
         md["config_toml"] = to_toml(doc)
         md["config_source"] = config_source
-        self._writer.add_metadata("posd", md)
-        self._writer.add_metadata(
-            "posd.replay",
-            {"source": str(source.path), "config_source": config_source, "argv": repr(sys.argv)},
+        replay_md = {"source": str(source.path), "config_source": config_source}
+        replay_md["argv"] = repr(sys.argv)
+        self.path = path
+        if not path.parent.is_dir():  # the writer would make it: a mistyped path is an error
+            raise OutputError(f"--out {path}: cannot write: no directory {path.parent}")
+        self._writer = McapLogWriter(
+            path.parent,
+            file_name=path.name,
+            metadata={"posd": md, "posd.replay": replay_md},
+            encoder_for_topic=encoder_for_topic,
         )
-        self.messages = 0
+        try:
+            self._writer.open()
+        except FileExistsError:
+            raise OutputError(f"--out {path}: exists already (not overwritten)") from None
+        except OSError as exc:
+            raise OutputError(f"--out {path}: cannot write: {exc.strerror or exc}") from None
+        self._tick: list[tuple[str, int, Any]] = []
 
-    def _channel(self, topic: str) -> int:
-        cid = self._channels.get(topic)
-        if cid is None:
-            enc = encoder_for_topic(topic)
-            if enc is None:
-                raise AuditError(f"no encoder for topic {topic}")
-            name, writer = enc.schema_name, self._writer
-            if name not in self._schemas:
-                self._schemas[name] = writer.register_schema(
-                    name, enc.schema_encoding, enc.schema_data
-                )
-            cid = writer.register_channel(topic, enc.message_encoding, self._schemas[name])
-            self._channels[topic] = cid
-        return cid
+    @property
+    def messages(self) -> int:
+        return self._writer.stats.messages_written
 
-    def write(self, topic: str, log_time: int, message: Any) -> None:
-        data = message if type(message) is bytes else m.encode(message)
-        self._writer.add_message(self._channel(topic), log_time, data, log_time)
-        self.messages += 1
+    def write(self, topic: str, log_time: int, data: bytes) -> None:
+        self._tick.append((topic, log_time, data))
+
+    def end_tick(self) -> None:
+        batch, self._tick = self._tick, []
+        self._writer.write_many(batch)
+        self._check()
+
+    def _check(self) -> None:
+        stats = self._writer.stats
+        if stats.write_errors or stats.encode_errors:
+            raise OutputError(f"--out {self.path}: {stats.last_error}")
 
     def close(self) -> None:
-        self._writer.finish()  # type: ignore[no-untyped-call]
-        self._fh.close()
+        if self._tick:
+            self.end_tick()
+        self._writer.close()
+        self._check()
 
 
 @dataclass(frozen=True)
@@ -639,7 +641,10 @@ class _Outputs:
             self._tick.append((topic, log_time, data, log_time))
 
     def end_tick(self, t_ns: int) -> None:
-        """The tick at ``t_ns`` (monotonic) is complete: to the live view on time."""
+        """The tick at ``t_ns`` (monotonic) is complete: to the file as one batch, and to
+        the live view on time."""
+        if self.writer is not None:
+            self.writer.end_tick()
         if self.pacer is not None:
             batch, self._tick = self._tick, []
             self.pacer.publish(t_ns, batch)
@@ -920,7 +925,7 @@ def replay_log(
         deviation=replay.comparison.result(),
         out=None if writer is None else str(writer.path),
         file_complete=all(x.report is not None and x.report.complete for x in logs),
-        continuation=(START_TOPIC in log.topics() and recorded_start is None and first_tick > 0),
+        continuation=(recorded_start is None and first_tick > 0),
         messages_written=0 if writer is None else writer.messages,
         **({} if server is None or live is None else _live_figures(server, live, pacer)),
     )
