@@ -241,6 +241,52 @@ def test_size_capped_file_errors_are_counted_and_logging_resumes(tmp_path: Path)
     assert seen[-1] > 3000  # logging resumed after the failures
 
 
+_FAILED_OPEN_WRITER = textwrap.dedent(
+    """
+    import json, resource, signal, sys, time
+    from daq.mcap_writer import McapLogWriter
+    from daq.messages import JsonEncoder
+    signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # EFBIG as an OSError instead
+    big = {"config_toml": "x" * 20_000}  # more than the file buffer: written at open
+    w = McapLogWriter(sys.argv[1], retry_interval_s=0.02, metadata={"posd": big})
+    w.add_channel("/count", JsonEncoder("test.Count", {"type": "object"}))
+    resource.setrlimit(resource.RLIMIT_FSIZE, (1, resource.RLIM_INFINITY))
+    for i in range(300):  # every open fails at its metadata: the disk is full
+        w.write_many([("/count", i, {"i": i})] * 19)
+        time.sleep(0.001)
+    resource.setrlimit(resource.RLIMIT_FSIZE, (resource.RLIM_INFINITY,) * 2)
+    time.sleep(0.05)
+    for i in range(300, 400):
+        w.write_many([("/count", i, {"i": i})])
+    w.close()
+    s = w.stats
+    print(json.dumps({"errors": s.write_errors, "files": [str(f) for f in w.files]}))
+    """
+)
+
+
+def test_an_open_that_fails_leaves_no_writer_behind(tmp_path: Path) -> None:
+    """A full disk fails the new file's metadata write: that SDK writer is closed at once.
+    (Left on the writer's context it got every later message, refused each and printed
+    the refusal: 900 lines in a 3 s outage filled a daemon's stderr pipe and stalled it.)
+    Once the disk has room, the next file holds everything written from then on."""
+    proc = subprocess.run(
+        [sys.executable, "-c", _FAILED_OPEN_WRITER, str(tmp_path)],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert "AttemptedWriteAfterFailure" not in proc.stderr
+    stats = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert stats["errors"] >= 2  # the open failed and was retried, failing again
+    [path] = [Path(f) for f in stats["files"]]  # failed opens leave no file behind
+    assert [json.loads(m.data)["i"] for _t, m in read_tolerant(path).messages] == list(
+        range(300, 400)
+    )
+
+
 # -- the removed-file check reads an unlinked file back instead of keeping copies -----
 
 
