@@ -107,14 +107,15 @@ def make_log_dir(path: str | os.PathLike[str], mode: int = DIR_MODE) -> None:
 
 
 def create_exclusive(path: str | os.PathLike[str], mode: int = FILE_MODE) -> Any:
-    """A new file opened for binary writing (its descriptor reads too) with ``mode``
-    whatever the umask (``O_CREAT | O_EXCL | O_NOFOLLOW``, then ``fchmod``);
+    """A new file opened for unbuffered binary writing (its descriptor reads too) with
+    ``mode`` whatever the umask (``O_CREAT | O_EXCL | O_NOFOLLOW``, then ``fchmod``);
     FileExistsError if anything (a file, a symlink) is already at ``path``: nothing is
-    ever overwritten."""
+    ever overwritten. Unbuffered: the SDK writes whole chunks (a few writes a flush), and
+    a seek then never has buffered bytes to write (and fail) first."""
     fd = os.open(path, _OPEN_FLAGS, mode)
     try:
         os.fchmod(fd, mode)
-        return os.fdopen(fd, "wb")
+        return os.fdopen(fd, "wb", buffering=0)
     except BaseException:
         os.close(fd)
         with contextlib.suppress(OSError):
@@ -183,9 +184,11 @@ class _TrackedFile:
 
     The position is counted, not asked of the OS: the SDK asks it (``seek(0, 1)``) around
     every record it writes, and ``tell`` of a file is a system call that gives up the GIL.
-    The first OSError of a write, seek or flush is kept in :attr:`error`: the SDK turns it
-    into an error of its own, or only logs it when a chunk fills inside ``Channel.log``, so
-    the writer looks here after every batch."""
+    A write that fails is kept in :attr:`error` (the first OSError) and answered "0 bytes
+    written", which the SDK turns into an error of its own (a flush raises it; inside
+    ``Channel.log``, when a chunk fills, the SDK only prints it), so the writer looks here
+    after every batch. Not raised through the SDK: it would print the Python traceback
+    in its message, a traceback on the daemon's stderr for a full disk."""
 
     __slots__ = ("_position", "_raw", "end", "error")
 
@@ -197,11 +200,13 @@ class _TrackedFile:
         self.error: OSError | None = None
 
     def write(self, data: bytes) -> int:
+        if self.error is not None:
+            return 0
         try:
             n = int(self._raw.write(data))
         except OSError as exc:
-            self.error = self.error or exc
-            raise
+            self.error = exc
+            return 0
         self._position += n
         if self._position > self.end:
             self.end = self._position

@@ -287,6 +287,51 @@ def test_an_open_that_fails_leaves_no_writer_behind(tmp_path: Path) -> None:
     )
 
 
+_FULL_CHUNK_WRITER = textwrap.dedent(
+    """
+    import json, resource, signal, sys
+    from daq.mcap_writer import McapLogWriter
+    from daq.messages import JsonEncoder
+    signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+    w = McapLogWriter(sys.argv[1], chunk_size=2000, retry_interval_s=60)
+    w.add_channel("/count", JsonEncoder("test.Count", {"type": "object"}))
+    w.write_many([("/count", i, {"i": i}) for i in range(50)])
+    w.flush()
+    resource.setrlimit(resource.RLIMIT_FSIZE, (1, resource.RLIM_INFINITY))
+    written = [w.write_many([("/count", i, {"i": i, "pad": "p" * 200})]) for i in range(50, 80)]
+    s = w.stats
+    print(json.dumps({"written": written, "errors": s.write_errors, "lost": s.messages_lost,
+                      "total_written": s.messages_written, "last_error": s.last_error}))
+    """
+)
+
+
+def test_a_chunk_that_fills_on_a_full_disk_is_reported_without_a_traceback(
+    tmp_path: Path,
+) -> None:
+    """A chunk that fills inside the SDK's ``Channel.log`` on a full disk: the SDK only
+    prints that failure (it cannot raise there). An OSError raised through the SDK (as a
+    buffered file's seek did, flushing its buffer first) is printed with its Python
+    traceback: a traceback on the daemon's stderr for a full disk, seen in a stressed CI
+    run of the daemon's disk-full test. posd's file is unbuffered and answers a failed
+    write with "0 bytes written"; the writer reports the real error itself, once, and
+    counts the chunk as lost. (With the buffered, raising file this test fails.)"""
+    proc = subprocess.run(
+        [sys.executable, "-c", _FULL_CHUNK_WRITER, str(tmp_path)],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert "Traceback" not in proc.stderr
+    stats = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert stats["errors"] == 1 and "File too large" in stats["last_error"]
+    assert 0 in stats["written"]  # the batch whose chunk could not be written
+    assert stats["total_written"] == 50 and stats["lost"] == 30  # every message once
+    assert "MCAP write failed" in proc.stderr
+
+
 # -- the removed-file check reads an unlinked file back instead of keeping copies -----
 
 
