@@ -9,9 +9,10 @@ SDK's rule; posd's readers use ``log_time`` only).
 The MCAP records are written by foxglove-sdk's MCAP sink (Rust, through its public Python
 API: ``foxglove.open_mcap`` on a file object of ours, ``foxglove.Channel.log``), not by
 ``mcap.writer.Writer``: on the daemon's own records (``bench.writer_cost``, 19 messages a
-tick) mcap's pure-Python writer costs 77 us of CPU per tick before posd does anything,
-the SDK ~17 us with the compression. The same SDK already serves the live view. The files
-are plain MCAP, read back by the ``mcap`` reader like any other.
+tick) mcap's pure-Python writer costs 77 us of CPU per tick before posd does anything;
+posd's whole writer on the SDK, encoding and compression included, 42 us. The same SDK
+serves the live view. The files are plain MCAP, read back by the ``mcap`` reader like
+any other.
 
 Durability: chunks are zstd-compressed and closed (the SDK writer's ``flush()`` ends the
 chunk in progress and flushes the stream) at least every ``flush_interval_s``, so after a
