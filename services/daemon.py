@@ -769,21 +769,20 @@ class Daemon:
         cfg = self.config
         ticker: RealtimeTicker | ReplayTicker
         offline = cfg.daq.offline
+        n_ticks = (
+            None if cfg.daq.duration_s is None else round(cfg.daq.duration_s * cfg.daq.rate_hz)
+        )
         if offline:
             backend = self._backend
             t0 = int(getattr(backend, "replay_start_ns", None) or monotonic_ns())
             times: Iterator[int]
-            if cfg.daq.duration_s is None:
+            if n_ticks is None:
                 # a recording replayed in lockstep: until it is exhausted
                 times = (t0 + k * self.period_ns for k in itertools.count())
             else:
-                count = round(cfg.daq.duration_s * cfg.daq.rate_hz)
-                times = uniform_times(t0, self.period_ns, count)
+                times = uniform_times(t0, self.period_ns, n_ticks)
             ticker = ReplayTicker(times, self.period_ns)
-        n_ticks = (
-            None if cfg.daq.duration_s is None else round(cfg.daq.duration_s * cfg.daq.rate_hz)
-        )
-        if not offline:
+        else:
             ticker = RealtimeTicker(
                 self.period_ns, round(cfg.daq.late_tolerance_ms * 1e6), end_index=n_ticks
             )
