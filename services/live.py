@@ -104,8 +104,8 @@ class LiveServer:
         self._server: Any = None
         self._channels: dict[str, Any] = {}
         """topic -> SDK channel"""
-        self._subscribed: dict[int, int] = {}
-        """SDK channel id -> number of clients subscribed to it"""
+        self._subscribed: dict[str, int] = {}
+        """topic -> number of clients subscribed to its channel (one channel a topic)"""
         self._live: dict[str, Any] = {}
         """topic -> the SDK channel's ``log``, only channels with a subscriber (read by
         the writer thread without a lock: replaced, never mutated)"""
@@ -118,8 +118,8 @@ class LiveServer:
         self._shared = False
         """serving another owner's context (the MCAP writer's): its channels, its logging"""
         self._served_topics: frozenset[str] = frozenset()
-        """topics with a subscriber (shared context: what :meth:`publish` counts)"""
-        self._topic_subscriptions: dict[str, int] = {}
+        """topics with a subscriber (shared context: what :meth:`publish` counts; read
+        without a lock: replaced, never mutated)"""
 
     @property
     def port(self) -> int:
@@ -262,22 +262,19 @@ class LiveServer:
 
     # -- SDK callbacks (its threads) --------------------------------------------------------
 
-    def _subscription(self, client_id: int, channel_id: int, topic: str, delta: int) -> None:
+    def _subscription(self, client_id: int, topic: str, delta: int) -> None:
         with self._lock:
-            count = self._subscribed.get(channel_id, 0) + delta
+            count = self._subscribed.get(topic, 0) + delta
             if count > 0:
-                self._subscribed[channel_id] = count
+                self._subscribed[topic] = count
             else:
-                self._subscribed.pop(channel_id, None)
+                self._subscribed.pop(topic, None)
             self.stats.subscriptions = max(0, self.stats.subscriptions + delta)
-            topics = dict(self._topic_subscriptions)
-            topics[topic] = topics.get(topic, 0) + delta
-            self._topic_subscriptions = {t: n for t, n in topics.items() if n > 0}
-            self._served_topics = frozenset(self._topic_subscriptions)
+            self._served_topics = frozenset(self._subscribed)
             self._live = {  # the native channel's log: the Python wrapper costs ~1 us
                 t: ch.base.log
                 for t, ch in self._channels.items()
-                if ch is not None and ch.id() in self._subscribed
+                if ch is not None and t in self._subscribed
             }
             if delta > 0:  # after _live: a publish once the waiter wakes reaches the client
                 self._subscribed_event.set()
@@ -308,7 +305,7 @@ class _Listener(ServerListener):
         self._server = server
 
     def on_subscribe(self, client: Any, channel: Any) -> None:
-        self._server._subscription(client.id, channel.id, channel.topic, +1)
+        self._server._subscription(client.id, channel.topic, +1)
 
     def on_unsubscribe(self, client: Any, channel: Any) -> None:
-        self._server._subscription(client.id, channel.id, channel.topic, -1)
+        self._server._subscription(client.id, channel.topic, -1)
