@@ -12,6 +12,7 @@ import sys
 import textwrap
 import time
 from pathlib import Path
+from typing import Any
 
 import pytest
 from mcap.reader import make_reader
@@ -144,14 +145,27 @@ _KILLED_WRITER = textwrap.dedent(
 )
 
 
-def test_sigkill_loses_at_most_what_followed_the_last_flush(tmp_path: Path) -> None:
-    proc = subprocess.run(
-        [sys.executable, "-c", _KILLED_WRITER, str(tmp_path)],
+def _run_script(script: str, out: Path) -> subprocess.CompletedProcess[str]:
+    """Run a writer script (``sys.argv[1]`` = ``out``) in its own Python process."""
+    return subprocess.run(
+        [sys.executable, "-c", script, str(out)],
         cwd=ROOT,
         capture_output=True,
         text=True,
         timeout=60,
     )
+
+
+def _writer_stats(script: str, out: Path) -> tuple[dict[str, Any], str]:
+    """A writer script that must exit 0: the JSON its last stdout line holds, and its
+    stderr."""
+    proc = _run_script(script, out)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    return json.loads(proc.stdout.strip().splitlines()[-1]), proc.stderr
+
+
+def test_sigkill_loses_at_most_what_followed_the_last_flush(tmp_path: Path) -> None:
+    proc = _run_script(_KILLED_WRITER, tmp_path)
     assert proc.returncode == -signal.SIGKILL, proc.stderr
     [path] = list(tmp_path.glob("*.mcap"))
     back = read_tolerant(path)
@@ -219,18 +233,10 @@ _SIZE_CAPPED_WRITER = textwrap.dedent(
 
 
 def test_size_capped_file_errors_are_counted_and_logging_resumes(tmp_path: Path) -> None:
-    proc = subprocess.run(
-        [sys.executable, "-c", _SIZE_CAPPED_WRITER, str(tmp_path)],
-        cwd=ROOT,
-        capture_output=True,
-        text=True,
-        timeout=60,
-    )
-    assert proc.returncode == 0, proc.stderr[-2000:]
-    stats = json.loads(proc.stdout.strip().splitlines()[-1])
+    stats, stderr = _writer_stats(_SIZE_CAPPED_WRITER, tmp_path)
     assert stats["errors"] >= 1 and stats["files"] >= 2  # failed, then a new file
     assert stats["written"] + stats["lost"] >= 4000
-    assert "MCAP write failed" in proc.stderr and "retrying in 0.05 s" in proc.stderr
+    assert "MCAP write failed" in stderr and "retrying in 0.05 s" in stderr
     files = sorted(tmp_path.glob("*.mcap"))
     seen: list[int] = []
     for path in files:
@@ -270,16 +276,8 @@ def test_an_open_that_fails_leaves_no_writer_behind(tmp_path: Path) -> None:
     (Left on the writer's context it got every later message, refused each and printed
     the refusal: 900 lines in a 3 s outage filled a daemon's stderr pipe and stalled it.)
     Once the disk has room, the next file holds everything written from then on."""
-    proc = subprocess.run(
-        [sys.executable, "-c", _FAILED_OPEN_WRITER, str(tmp_path)],
-        cwd=ROOT,
-        capture_output=True,
-        text=True,
-        timeout=60,
-    )
-    assert proc.returncode == 0, proc.stderr[-2000:]
-    assert "AttemptedWriteAfterFailure" not in proc.stderr
-    stats = json.loads(proc.stdout.strip().splitlines()[-1])
+    stats, stderr = _writer_stats(_FAILED_OPEN_WRITER, tmp_path)
+    assert "AttemptedWriteAfterFailure" not in stderr
     assert stats["errors"] >= 2  # the open failed and was retried, failing again
     [path] = [Path(f) for f in stats["files"]]  # failed opens leave no file behind
     assert [json.loads(m.data)["i"] for _t, m in read_tolerant(path).messages] == list(
@@ -316,20 +314,12 @@ def test_a_chunk_that_fills_on_a_full_disk_is_reported_without_a_traceback(
     run of the daemon's disk-full test. posd's file is unbuffered and answers a failed
     write with "0 bytes written"; the writer reports the real error itself, once, and
     counts the chunk as lost. (With the buffered, raising file this test fails.)"""
-    proc = subprocess.run(
-        [sys.executable, "-c", _FULL_CHUNK_WRITER, str(tmp_path)],
-        cwd=ROOT,
-        capture_output=True,
-        text=True,
-        timeout=60,
-    )
-    assert proc.returncode == 0, proc.stderr[-2000:]
-    assert "Traceback" not in proc.stderr
-    stats = json.loads(proc.stdout.strip().splitlines()[-1])
+    stats, stderr = _writer_stats(_FULL_CHUNK_WRITER, tmp_path)
+    assert "Traceback" not in stderr
     assert stats["errors"] == 1 and "File too large" in stats["last_error"]
     assert 0 in stats["written"]  # the batch whose chunk could not be written
     assert stats["total_written"] == 50 and stats["lost"] == 30  # every message once
-    assert "MCAP write failed" in proc.stderr
+    assert "MCAP write failed" in stderr
 
 
 # -- the removed-file check reads an unlinked file back instead of keeping copies -----
