@@ -257,6 +257,7 @@ class AlarmStatistics(NamedTuple):
     residual_lag1: float = 0.0  # ... and of r_t r_(t-1)
     gyro_step_normal_rps: float = 0.0  # the caller's: the largest one-tick gyro change
     gyro_frozen_normal_ticks: int = 0  # ... and longest run of an unchanged gyro value
+    along_change_variance: float = math.nan  # the caller's: spread of its period-to-period change
 
 
 class AlarmVerdict(NamedTuple):
@@ -368,5 +369,6 @@ def alarm_step(
         lag1,
         stats.gyro_step_normal_rps,
         stats.gyro_frozen_normal_ticks,
+        stats.along_change_variance,
     )
     return new, AlarmVerdict(transient, sustained, threshold, residual, *shown)

@@ -505,6 +505,8 @@ class AlarmEvidence(NamedTuple):
     gyro_step_sign: float = 0.0  # its sign
     previous_gyro_step_rps: float = 0.0  # ... and the previous period's, with its sign
     previous_gyro_step_sign: float = 0.0
+    previous_along_m: float = math.nan  # the previous period's along_m, if it had every tick
+    previous_along_ticks: int = 0
 
     def next_period(self, excursion: bool) -> AlarmEvidence:
         """The run counters only (a new update period), and the excursion's sums while
@@ -516,6 +518,8 @@ class AlarmEvidence(NamedTuple):
             last_yaw_rate=self.last_yaw_rate,
             previous_gyro_step_rps=self.gyro_step_rps,
             previous_gyro_step_sign=self.gyro_step_sign,
+            previous_along_m=self.along_m,
+            previous_along_ticks=self.along_ticks,
             excursion_ticks=self.excursion_ticks if excursion else 0,
             excursion_gyro_rps=self.excursion_gyro_rps if excursion else 0.0,
             excursion_wheels_rps=self.excursion_wheels_rps if excursion else 0.0,
@@ -1647,6 +1651,8 @@ def _alarm_evidence(
         step_sign,
         ev.previous_gyro_step_rps,
         ev.previous_gyro_step_sign,
+        ev.previous_along_m,
+        ev.previous_along_ticks,
     )
 
 
@@ -1750,6 +1756,13 @@ def _gyro_misbehaved(
     return None
 
 
+def _learnt_variance(variance: float, value: float, n: float) -> float:
+    """An exponentially weighted mean of ``value**2`` over about ``n`` updates (the first
+    value itself when nothing is learnt yet, ``variance`` NaN)."""
+    square = value * value
+    return square if not math.isfinite(variance) else variance + (square - variance) / n
+
+
 def _heading_alarm(
     consts: _TickConstants,
     st: UpdateStatus,
@@ -1774,11 +1787,25 @@ def _heading_alarm(
     ``gyro_bias_change`` (its text says when the gyro's value has not moved for
     ``_FROZEN_TICKS`` ticks: frozen, or dead); else the wheels (``wheel_slip``, or
     ``sustained_wheel_slip`` from the CUSUM). A heading disagreement says that one wheel ran
-    ahead *or* the other behind: the wheels' mean travel against the accelerometer's speed
-    over the period tells which when it is beyond 3 sigma of its learnt normal spread
-    (ahead: the wheels read more); else the wheel ahead is named (a wheel spinning on its
-    drive or a tyre losing radius reads more than it rolls), with the other reading in the
-    text. An event ends after ``event_clear_updates`` updates in motion without an alarm (an
+    ahead *or* the other behind; the wheels' *mean* travel tells which (the wheel that read
+    e more moves it by +e/2, the other reading e less by -e/2):
+
+    - a transient alarm (a slip burst or bump, at most a period or two): the change of the
+      wheels' mean travel less the accelerometer speed's from the period before to this
+      one. The accelerometer's speed error between two Eq. 12 updates changes slowly, so
+      the difference cancels it: on the clean simulated drive the period's own figure
+      spreads by 1.3 mm, its change by 0.7 mm, against +-(0.5-2.5) mm of a 1-5 mm bump.
+      The two hypotheses (+e/2 and -e/2, equally likely: a crack reads less, a bump more)
+      are told apart by its sign, the maximum-likelihood choice under any symmetric noise
+      (bench.diagnosis, 96 bumps: 94 named right against 46 by the period's own figure and
+      its 3 sigma test; 100 slip bursts: 100 right);
+    - a sustained alarm (the CUSUM: slip or a tyre losing radius over seconds, which moves
+      that change by nothing measurable in one period): the period's own figure when it is
+      beyond 3 sigma of its learnt normal spread (ahead: the wheels read more);
+    - else the wheel ahead is named (a wheel spinning on its drive or a tyre losing radius
+      reads more than it rolls), with the other reading in the text.
+
+    An event ends after ``event_clear_updates`` updates in motion without an alarm (an
     encoder_stopped event only once both wheels read motion again)."""
     params = consts.params
     period_s = consts.period_ticks * consts.dt
@@ -1797,13 +1824,21 @@ def _heading_alarm(
     t_ns = st.t_ns
     left_still = evidence.left_still_ticks > 0
     right_still = evidence.right_still_ticks > 0
-    along = evidence.along_m if evidence.along_ticks == consts.period_ticks else math.nan
+    full = consts.period_ticks
+    along = evidence.along_m if evidence.along_ticks == full else math.nan
+    before = evidence.previous_along_m if evidence.previous_along_ticks == full else math.nan
+    along_change = along - before  # (NaN unless both periods had every tick)
     alarm = verdict.transient or verdict.sustained
-    if learn and not alarm and math.isfinite(along):
+    if learn and not alarm:
         n = min(float(params.alarm_memory_updates), 10.0 + stats.updates)
-        var = stats.along_variance
-        var = along * along if not math.isfinite(var) else var + (along * along - var) / n
-        stats = stats._replace(along_variance=var)
+        if math.isfinite(along):
+            stats = stats._replace(along_variance=_learnt_variance(stats.along_variance, along, n))
+        if math.isfinite(along_change):
+            stats = stats._replace(
+                along_change_variance=_learnt_variance(
+                    stats.along_change_variance, along_change, n
+                )
+            )
     if learn and not alarm:
         stats = stats._replace(
             gyro_step_normal_rps=max(stats.gyro_step_normal_rps, evidence.gyro_step_rps),
@@ -1875,7 +1910,18 @@ def _heading_alarm(
     else:
         cause = "wheel_slip" if verdict.transient else "sustained_wheel_slip"
         sigma = math.sqrt(stats.along_variance) if math.isfinite(stats.along_variance) else 0.0
-        if math.isfinite(along) and sigma > 0.0 and abs(along) > _ALONG_SIGMAS * sigma:
+        change_var = stats.along_change_variance
+        if verdict.transient and math.isfinite(along_change) and math.isfinite(change_var):
+            # a jump of one wheel: which one, from the change of the wheels' mean travel
+            # against the accelerometer's since the period before (see _heading_alarm)
+            component = ahead if along_change >= 0.0 else behind
+            side = (
+                f"the wheels' mean travel against the accelerometer's changed "
+                f"{1000 * along_change:+.1f} mm from the period before (normal spread "
+                f"{1000 * math.sqrt(change_var):.1f} mm): the wheel that read "
+                + ("more" if along_change >= 0.0 else "less")
+            )
+        elif math.isfinite(along) and sigma > 0.0 and abs(along) > _ALONG_SIGMAS * sigma:
             component = ahead if along > 0.0 else behind
             side = (
                 f"the wheels' mean travel {1000 * along:+.1f} mm against the accelerometer's "

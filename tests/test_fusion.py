@@ -263,6 +263,25 @@ def test_bump_is_detected_as_an_event_and_rejected() -> None:
     assert abs(f.calibration.gyro_bias_rps) < math.radians(0.05)
 
 
+def test_a_wheel_that_reads_less_is_named_not_the_other_one_ahead() -> None:
+    # a crack: the right wheel reads 5 mm *less* over 50 ms. Eq. 11 alone cannot tell it
+    # from the left wheel reading 5 mm more; the wheels' mean travel against the
+    # accelerometer's, changed from the period before, can (it falls by 2.5 mm)
+    frames, _truth = generate(Motion(drive_s=14.0))
+    crack_at = 1400
+    frames = list(frames)
+    for k in range(crack_at, crack_at + 5):
+        frames[k] = replace(frames[k], d_right_m=frames[k].d_right_m - 0.001)
+    f = ErrorModelFilter(GEOMETRY, SYNTHETIC)
+    for frame in frames:
+        f.step(frame)
+    slips = [e for e in f.all_events() if e.cause == "wheel_slip"]
+    assert len(slips) == 1
+    assert slips[0].component == "right_wheel", slips[0].detail
+    assert "right wheel ran" in slips[0].detail and "behind" in slips[0].detail
+    assert "the wheel that read less" in slips[0].detail
+
+
 def test_invalid_wheels_are_bridged_and_reported() -> None:
     frames, truth = generate(Motion())
     frames = [
