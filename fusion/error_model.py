@@ -1501,6 +1501,8 @@ _ALARM_CAUSES = (
 )
 _HEADING_SOURCE = "odometry_gyro_heading"
 _FROZEN_TICKS = 5  # ticks in a row: a frozen code, the prefilter settled on it
+_FROZEN_CODES = 0.1
+"""a gyro value that moved by less than a tenth of a code in a tick has not moved"""
 _PERIOD_VOTE_MIN_RPS = 0.03
 """a period's vote (the mean of a_y / v over 0.1 s against the gyro and the wheels) names
 a sensor only beyond 0.03 rad/s: three times the noise of that mean at 1 m/s (the 10-bit
@@ -1611,7 +1613,8 @@ def _alarm_evidence(
     if gyro_ok:
         signed = frame.yaw_rate_rps - ev.last_yaw_rate
         change = abs(signed)
-        frozen = ev.gyro_frozen_ticks + 1 if change < 0.01 * params.gyro_resolution_rps else 0
+        still = change < _FROZEN_CODES * params.gyro_resolution_rps
+        frozen = ev.gyro_frozen_ticks + 1 if still else 0
         if change > step:  # (NaN before the first valid value: never)
             step, step_sign = change, math.copysign(1.0, signed)
     vote_ticks, vote_gyro, vote_wheels = ev.vote_ticks, ev.vote_gyro_rps, ev.vote_wheels_rps
@@ -1727,7 +1730,8 @@ def _gyro_misbehaved(
       (nu = theta_e - theta_g falls when the gyro rate jumps up): a gyro that died to its
       zero-rate code in a turn, or a bias step. A real yaw motion that fast would have
       jolted the gyro as hard in normal operation too.
-    - **frozen**: the gyro value has not moved (to 1 % of a code) for more than
+    - **frozen**: the gyro value has not moved (by a tenth of a code: a frozen code through
+      the prefilter settles to that within a few ticks) for more than
       ``_GYRO_FROZEN_FACTOR`` times the longest such run of normal operation and at least
       ``_FROZEN_TICKS`` ticks: a live, noisy gyro never holds its value; one whose bus
       signal holds codes for seconds learns so and is not suspected.

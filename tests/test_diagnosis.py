@@ -141,6 +141,21 @@ def test_a_gyro_that_dies_in_a_turn_is_named_as_the_gyro(simulate) -> None:
     assert "jumped" in first["text"] and "normal operation" in first["text"]
 
 
+@pytest.mark.parametrize("run", [5, 15])
+def test_a_gyro_frozen_mid_drive_is_named_once_its_prefiltered_value_settles(run) -> None:
+    # bench.diagnosis's own draws for these gyro_stuck runs: Eq. 11 fails ~0.1 s after the
+    # freeze, when the prefiltered value of the frozen code has settled to a tenth of a
+    # code but not yet to a hundredth (these runs named a wheel before)
+    from bench import diagnosis
+
+    rng = np.random.default_rng([run, diagnosis.CLASSES.index("gyro_stuck")])
+    case = diagnosis.simulate_case("gyro_stuck", run, rng)
+    first = case["first_alarm"]
+    assert first is not None and case["latency_s"] <= 0.3
+    assert (first["cause"], first["component"]) == ("gyro_bias_change", "gyro"), first["text"]
+    assert "has not moved" in first["text"]
+
+
 def _gyro_evidence(step: float, frozen: int = 0) -> AlarmEvidence:
     return AlarmEvidence(
         gyro_step_rps=abs(step), gyro_step_sign=math.copysign(1.0, step), gyro_frozen_ticks=frozen
