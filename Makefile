@@ -23,7 +23,7 @@ run: $(STAMP)
 
 lint: $(TEST_STAMP)
 	$(BIN)/ruff check .
-	$(BIN)/mypy fusion
+	$(BIN)/mypy fusion hal daq services bench
 
 test: $(TEST_STAMP) lint
 	$(BIN)/python -m pytest

@@ -254,7 +254,8 @@ class _InjectingBackend(VirtualBackend):
 
     @staticmethod
     def _code_of(calibration: Any, value: float) -> int:
-        return round((value - calibration.offset) / calibration.scale)
+        code: float = (value - calibration.offset) / calibration.scale
+        return round(code)
 
     def _begin_read(self, t_ns: int) -> None:
         super()._begin_read(t_ns)

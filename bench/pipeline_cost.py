@@ -53,10 +53,12 @@ def _inputs(seconds: float) -> tuple[Any, Any, list[tuple[Any, Any]]]:
     from daq.pipeline import backend_ticks
     from daq.sampler import uniform_times
     from hal.registry import create_backend
+    from hal.virtual.backend import VirtualBackend
     from services.config import load_config
 
     cfg = load_config(None, environ={})
     backend = create_backend(cfg.hal)
+    assert isinstance(backend, VirtualBackend)  # the default config's backend
     backend.open()
     try:
         n = round(seconds * 1e9 / PERIOD_NS)

@@ -55,6 +55,14 @@ from typing_extensions import TypedDict  # pydantic's schemas need it before Pyt
 SCHEMA_ENCODING = "jsonschema"
 MESSAGE_ENCODING = "json"
 
+# posd's own schema names (the classes below carry theirs as ``schema_name`` too)
+RAW_COUNTER = "posd.RawCounter"
+RAW_CODE = "posd.RawCode"
+CAN_FRAME = "posd.CanFrame"
+SENSOR = "posd.Sensor"
+ESTIMATE_STATE = "posd.EstimateState"
+FUSION_STATUS = "posd.FusionStatus"
+DAQ_TIMING = "posd.DaqTiming"
 POSE_IN_FRAME = "foxglove.PoseInFrame"
 FRAME_TRANSFORM = "foxglove.FrameTransform"
 LOG = "foxglove.Log"
@@ -91,7 +99,7 @@ def _schema_name(name: str) -> Any:
     return mark
 
 
-@_schema_name("posd.RawCounter")
+@_schema_name(RAW_COUNTER)
 class RawCounterMessage(TypedDict):
     """``/raw/counter/<channel>``: one counter read as the HAL returned it."""
 
@@ -107,7 +115,7 @@ class RawCounterMessage(TypedDict):
     detail: NotRequired[str]
 
 
-@_schema_name("posd.RawCode")
+@_schema_name(RAW_CODE)
 class RawCodeMessage(TypedDict):
     """``/raw/adc/<channel>`` (ADC codes) or ``/raw/code/<channel>`` (bus signals)."""
 
@@ -123,7 +131,7 @@ class RawCodeMessage(TypedDict):
     detail: NotRequired[str]
 
 
-@_schema_name("posd.CanFrame")
+@_schema_name(CAN_FRAME)
 class CanFrameMessage(TypedDict):
     """``/raw/can``: every CAN frame the bridge received, as received."""
 
@@ -138,7 +146,7 @@ class CanFrameMessage(TypedDict):
     channel: NotRequired[str | None]
 
 
-@_schema_name("posd.Sensor")
+@_schema_name(SENSOR)
 class SensorMessage(TypedDict):
     """``/sensor/<role>``: the physical value before and after the prefilter."""
 
@@ -158,7 +166,7 @@ class SensorMessage(TypedDict):
     reason: str
 
 
-@_schema_name("posd.EstimateState")
+@_schema_name(ESTIMATE_STATE)
 class StateMessage(TypedDict):
     """``/estimate/state``: the error-model filter's full output for one tick."""
 
@@ -184,7 +192,7 @@ class StateMessage(TypedDict):
     at_rest: Annotated[bool, _doc("zero-velocity detected")]
 
 
-@_schema_name("posd.FusionStatus")
+@_schema_name(FUSION_STATUS)
 class FusionStatusMessage(TypedDict):
     """``/fusion/status/<source>``: the per-update status record."""
 
@@ -200,7 +208,7 @@ class FusionStatusMessage(TypedDict):
     fused: bool
 
 
-@_schema_name("posd.DaqTiming")
+@_schema_name(DAQ_TIMING)
 class TimingMessage(TypedDict):
     """``/daq/timing``: one record per tick of the sampler."""
 

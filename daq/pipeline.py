@@ -125,19 +125,19 @@ class TickTiming:
 
 
 _TOPIC_SCHEMAS = (  # (topic or prefix + "*", schema name); first match wins
-    ("/raw/counter/*", m.RawCounterMessage.schema_name),
-    ("/raw/adc/*", m.RawCodeMessage.schema_name),
-    ("/raw/code/*", m.RawCodeMessage.schema_name),
-    ("/raw/can", m.CanFrameMessage.schema_name),
-    ("/sensor/*", m.SensorMessage.schema_name),
+    ("/raw/counter/*", m.RAW_COUNTER),
+    ("/raw/adc/*", m.RAW_CODE),
+    ("/raw/code/*", m.RAW_CODE),
+    ("/raw/can", m.CAN_FRAME),
+    ("/sensor/*", m.SENSOR),
     ("/estimate/pose", m.POSE_IN_FRAME),
     ("/estimate/start", m.POSE_IN_FRAME),
     ("/truth/pose", m.POSE_IN_FRAME),
     ("/tf", m.FRAME_TRANSFORM),
-    ("/estimate/state", m.StateMessage.schema_name),
-    ("/fusion/status/*", m.FusionStatusMessage.schema_name),
+    ("/estimate/state", m.ESTIMATE_STATE),
+    ("/fusion/status/*", m.FUSION_STATUS),
     ("/diagnostics", m.LOG),
-    ("/daq/timing", m.TimingMessage.schema_name),
+    ("/daq/timing", m.DAQ_TIMING),
 )
 
 

@@ -452,8 +452,10 @@ class CanBackend(Backend):
                 raise CanConfigError(
                     "hal.options.heartbeat_state_signal needs hal.options.heartbeat_message"
                 )
-            choices = find_signal(message, options.heartbeat_state_signal).choices or {}
-            self._state_names = {int(k): str(v) for k, v in dict(choices).items()}
+            choices: dict[Any, Any] = dict(
+                find_signal(message, options.heartbeat_state_signal).choices or {}
+            )
+            self._state_names = {int(k): str(v) for k, v in choices.items()}
         self._device_fault = ""
         self._opened_ns = 0
         self._wall = WallClock.capture()
