@@ -720,6 +720,16 @@ class Daemon:
         start = start_pose(cfg, snapshot.t_ns, snapshot.truth)
         if cfg.start.from_truth and self._file_start is not None:
             start = self._file_start
+        ignored = sorted(cfg.start.model_fields_set & {"x_m", "y_m", "theta_rad"})
+        from_truth = snapshot.truth is not None or self._file_start is not None
+        if cfg.start.from_truth and ignored and from_truth:
+            self._report(
+                m.LOG_WARNING,
+                "start: [start] " + ", ".join(ignored) + " ignored: from_truth = true (the "
+                "default) starts from the ground truth's pose; set [start] from_truth = false "
+                "to start from them",
+                "posd",
+            )
         self._start_used = start
         return build_pipeline(
             cfg,

@@ -131,3 +131,28 @@ def test_run_config_end_to_end(name: str, tmp_path: Path) -> None:
         assert len(frames) > 100 and all(
             len(f["data"]) == 2 * f["dlc"] or f["is_remote_frame"] for f in frames[:200]
         )
+
+
+def test_a_start_pose_that_the_truth_overrides_is_warned_about(tmp_path: Path) -> None:
+    # [start] x_m with from_truth left at its default on a backend with truth: the truth
+    # wins, and the run says so instead of silently dropping the value
+    proc = run_posd(
+        "run", "--offline", "--duration", "0.5", "--out", str(tmp_path), POSD_START__X_M="1"
+    )
+    assert proc.returncode == 0, proc.stderr
+    assert "[start] x_m ignored: from_truth = true" in proc.stderr
+    diagnostics = [d["message"] for d in load(only_mcap(tmp_path)).decoded("/diagnostics")]
+    assert any("[start] x_m ignored" in text for text in diagnostics)
+    # from_truth = false: x_m is the start, no warning
+    quiet = run_posd(
+        "run",
+        "--offline",
+        "--duration",
+        "0.5",
+        "--out",
+        str(tmp_path / "own"),
+        POSD_START__X_M="1",
+        POSD_START__FROM_TRUTH="false",
+    )
+    assert quiet.returncode == 0, quiet.stderr
+    assert "ignored" not in quiet.stderr
