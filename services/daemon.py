@@ -19,6 +19,7 @@ from __future__ import annotations
 import asyncio
 import collections
 import contextlib
+import gc
 import itertools
 import json
 import logging
@@ -884,6 +885,12 @@ class Daemon:
             if not ready and pipeline is not None and pipeline.first_fused_tick is not None:
                 ready = True
                 notifier.notify("READY=1", f"STATUS=running: first tick fused ({tick.index})")
+                # Everything the run keeps from here on (modules, config, pipeline,
+                # writer) exists now: the cyclic collector need not walk it again. A full
+                # collection of those ~90 000 objects took 31 ms on the virtual robot
+                # (three 10 ms slots); frozen, it walks only what the run allocates later
+                # (gc.freeze, CPython's documented way to exempt long-lived objects).
+                gc.freeze()
             if wd_interval_ns is not None and now - last_ping >= wd_interval_ns:
                 fresh = last_fused_ns and now - last_fused_ns < wd_interval_ns
                 if fresh:
