@@ -1843,7 +1843,6 @@ def _heading_alarm(
                     stats.along_change_variance, along_change, n
                 )
             )
-    if learn and not alarm:
         stats = stats._replace(
             gyro_step_normal_rps=max(stats.gyro_step_normal_rps, evidence.gyro_step_rps),
             gyro_frozen_normal_ticks=max(
