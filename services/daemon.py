@@ -722,8 +722,8 @@ class Daemon:
         if cfg.start.from_truth and self._file_start is not None:
             start = self._file_start
         ignored = sorted(cfg.start.model_fields_set & {"x_m", "y_m", "theta_rad"})
-        from_truth = snapshot.truth is not None or self._file_start is not None
-        if cfg.start.from_truth and ignored and from_truth:
+        truth_pose = snapshot.truth is not None or self._file_start is not None
+        if cfg.start.from_truth and ignored and truth_pose:
             self._report(
                 m.LOG_WARNING,
                 "start: [start] " + ", ".join(ignored) + " ignored: from_truth = true (the "
