@@ -599,6 +599,10 @@ class LiveOptions:
     backlog_messages: int = 1024
 
 
+LIVE_DRAIN_S = 5.0
+"""how long a completed ``--live`` replay waits for its clients to take the last messages"""
+
+
 class _LivePacer:
     """Publishes each replayed tick's records to the live view when its time comes:
     tick time ``t`` at ``wall0 + (t - t0) / speed`` (the first tick at once); a replay
@@ -910,7 +914,11 @@ def replay_log(
         if writer is not None:
             writer.close()
         if server is not None:
-            server.stop()
+            # a replay that ran to its end lets the clients take its last messages: the
+            # SDK's close waits for each client's outbox, which its sending threads may
+            # take a while to empty on a loaded machine (at 1 s, a CI run beside two
+            # soaks lost the last pose); a stalled client holds the exit that long
+            server.stop(LIVE_DRAIN_S if completed else 1.0)
     wall_seconds = time.perf_counter() - opened - waited
     span = 0.0 if first_t is None or last_t is None else (last_t - first_t) / 1e9
     span += recorded.daq.period_ns / 1e9 if ticks else 0.0
