@@ -262,7 +262,7 @@ class LiveServer:
 
     # -- SDK callbacks (its threads) --------------------------------------------------------
 
-    def _subscription(self, client_id: int, topic: str, delta: int) -> None:
+    def _subscription(self, topic: str, delta: int) -> None:
         with self._lock:
             count = self._subscribed.get(topic, 0) + delta
             if count > 0:
@@ -305,7 +305,7 @@ class _Listener(ServerListener):
         self._server = server
 
     def on_subscribe(self, client: Any, channel: Any) -> None:
-        self._server._subscription(client.id, channel.topic, +1)
+        self._server._subscription(channel.topic, +1)
 
     def on_unsubscribe(self, client: Any, channel: Any) -> None:
-        self._server._subscription(client.id, channel.topic, -1)
+        self._server._subscription(channel.topic, -1)

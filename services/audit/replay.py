@@ -918,7 +918,10 @@ def replay_log(
             # SDK's close waits for each client's outbox, which its sending threads may
             # take a while to empty on a loaded machine (at 1 s, a CI run beside two
             # soaks lost the last pose); a stalled client holds the exit that long
-            server.stop(LIVE_DRAIN_S if completed else 1.0)
+            if completed:
+                server.stop(LIVE_DRAIN_S)
+            else:
+                server.stop()
     wall_seconds = time.perf_counter() - opened - waited
     span = 0.0 if first_t is None or last_t is None else (last_t - first_t) / 1e9
     span += recorded.daq.period_ns / 1e9 if ticks else 0.0
