@@ -65,10 +65,12 @@ innovations:
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, replace
 from functools import lru_cache
 from typing import Any, NamedTuple
 
+import numpy as np
 from scipy.stats import chi2
 
 
@@ -372,3 +374,66 @@ def alarm_step(
         stats.along_change_variance,
     )
     return new, AlarmVerdict(transient, sustained, threshold, residual, *shown)
+
+
+SHAPE_UPDATES = 20
+"""updates (2 s at 10 Hz) over which :func:`step_or_ramp` judges a sustained change: the
+sustained alarms of Eq. 11 fire 0.5-4 s after a change began, so the window holds its
+onset and the updates before it"""
+
+
+def _prais_winsten(columns: np.ndarray, rho: float) -> np.ndarray:
+    """Rows of ``columns`` (n x m) transformed so that AR(1) errors of lag-1 correlation
+    ``rho`` become white: row 0 times sqrt(1 - rho^2), row k minus rho times row k - 1."""
+    out = np.empty_like(columns)
+    out[0] = columns[0] * math.sqrt(1.0 - rho * rho)
+    out[1:] = columns[1:] - rho * columns[:-1]
+    return out
+
+
+def _sse(design: np.ndarray, target: np.ndarray) -> float:
+    coef, *_ = np.linalg.lstsq(design, target, rcond=None)
+    return float(np.sum((target - design @ coef) ** 2))
+
+
+class Shape(NamedTuple):
+    """What :func:`step_or_ramp` found."""
+
+    kind: str  # "step" or "ramp"
+    bic: float  # BIC of the line less the step's: > 0 favours the step
+    at: int  # the step's first value in the window
+    slope: float  # the line's slope, units of the values per update
+
+
+def step_or_ramp(values: Sequence[float], rho: float = 0.0) -> Shape:
+    """Whether a sustained change in ``values`` (one source's innovations, oldest first,
+    their errors AR(1) with lag-1 correlation ``rho``) is a *step* (the mean jumped once
+    and stayed) or a *ramp* (it grew steadily): ("step" | "ramp", the BIC difference, the
+    step's index in ``values``, the line's slope per update), a :class:`Shape`.
+
+    The two models are fitted by generalised least squares (Prais-Winsten: data and
+    regressors transformed so that the AR(1) errors are white): a step, two levels either
+    side of the best change point (three parameters), against a straight line (two). The
+    Bayesian information criterion prefers the step when n ln(SSE_line / SSE_step) >
+    ln n, the extra parameter's price; beyond +-6 the evidence counts as strong (Kass &
+    Raftery 1995). The whitening matters: Eq. 11's innovations are correlated (rho
+    0.6-0.9 learnt on the simulator), and to a white-noise fit a slow wander looks like
+    a step (with rho 0.7, |BIC| > 6 "step" on 21 % of pure-noise windows of 20; whitened,
+    on 1 %). Fewer than six values give ("ramp", 0, 0, 0): too few to tell."""
+    n = len(values)
+    if n < 6:
+        return Shape("ramp", 0.0, 0, 0.0)
+    rho = min(max(rho, 0.0), 0.95)
+    y = _prais_winsten(np.asarray(values, dtype=float)[:, None], rho)[:, 0]
+    k = np.arange(n, dtype=float)
+    line = _prais_winsten(np.column_stack([np.ones(n), k]), rho)
+    coef, *_ = np.linalg.lstsq(line, y, rcond=None)
+    sse_line = float(np.sum((y - line @ coef) ** 2))
+    best_sse, best_index = math.inf, 0
+    for index in range(2, n - 1):  # at least two values either side
+        after = (k >= index).astype(float)
+        sse = _sse(_prais_winsten(np.column_stack([1.0 - after, after]), rho), y)
+        if sse < best_sse:
+            best_sse, best_index = sse, index
+    bic = n * math.log(max(sse_line, 1e-30) / max(best_sse, 1e-30)) - math.log(n)
+    return Shape("step" if bic > 0.0 else "ramp", bic, best_index, float(coef[1]))

@@ -57,12 +57,14 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from fusion import kalman, plausibility
 from fusion.change_detection import (
+    SHAPE_UPDATES,
     AlarmStatistics,
     ChangeEvent,
     CusumState,
     OpenEvents,
     alarm_step,
     cusum_step,
+    step_or_ramp,
 )
 from fusion.errors import InvalidInputError
 from fusion.kalman import UpdateStatus
@@ -507,6 +509,7 @@ class AlarmEvidence(NamedTuple):
     previous_gyro_step_sign: float = 0.0
     previous_along_m: float = math.nan  # the previous period's along_m, if it had every tick
     previous_along_ticks: int = 0
+    recent_innovations: tuple[float, ...] = ()  # Eq. 11's last SHAPE_UPDATES in motion, rad
 
     def next_period(self, excursion: bool) -> AlarmEvidence:
         """The run counters only (a new update period), and the excursion's sums while
@@ -523,6 +526,7 @@ class AlarmEvidence(NamedTuple):
             excursion_ticks=self.excursion_ticks if excursion else 0,
             excursion_gyro_rps=self.excursion_gyro_rps if excursion else 0.0,
             excursion_wheels_rps=self.excursion_wheels_rps if excursion else 0.0,
+            recent_innovations=self.recent_innovations,
         )
 
 
@@ -1064,9 +1068,7 @@ def step(
 
     speed = 0.5 * (d_left + d_right) / dt
     # --- zero-velocity detection ----------------------------------------------------------
-    still_s, net_left, net_right, wheels_still = detect_rest(
-        state, frame, wheels_ok, params, dt
-    )
+    still_s, net_left, net_right, wheels_still = detect_rest(state, frame, wheels_ok, params, dt)
     at_rest = wheels_still and abs(yaw_rate) < params.rest_max_rate_rps
     held_left = held_right = 0.0
     if at_rest:
@@ -1318,6 +1320,14 @@ def step(
                     and acc.rest_ticks == 0
                     and abs(speed) > params.rest_speed_mps
                 )
+                # the innovations' shape over the last updates in motion (a stop, or a
+                # sensor out, begins a new window)
+                recent = (
+                    (*evidence.recent_innovations, st.innovation[0])[-SHAPE_UPDATES:]
+                    if learn
+                    else ()
+                )
+                evidence = evidence._replace(recent_innovations=recent)
                 open_events, heading_alarm, alarm_clear = _heading_alarm(
                     consts,
                     st,
@@ -1507,6 +1517,9 @@ _PERIOD_VOTE_MIN_RPS = 0.03
 """a period's vote (the mean of a_y / v over 0.1 s against the gyro and the wheels) names
 a sensor only beyond 0.03 rad/s: three times the noise of that mean at 1 m/s (the 10-bit
 accelerometer's 3.9 mg code, 1 mg of noise, ~0.01 m/s^2 over ten ticks)"""
+_SHAPE_STRONG_BIC = 6.0
+"""|BIC| of step against ramp beyond which the shape names the sensor: "strong" evidence
+on Kass & Raftery's scale (2 ln of the Bayes factor, 1995), not a value of ours"""
 _ALONG_SIGMAS = 3.0  # the wheels' travel against the accelerometer's names ahead/behind
 
 
@@ -1656,6 +1669,7 @@ def _alarm_evidence(
         ev.previous_gyro_step_sign,
         ev.previous_along_m,
         ev.previous_along_ticks,
+        ev.recent_innovations,
     )
 
 
@@ -1785,12 +1799,27 @@ def _heading_alarm(
     fires, what is at fault, how much, and the evidence. Appends to ``events``.
 
     Which component, in this order: a wheel that read no motion on its last ticks while the
-    other moved (``encoder_stopped``); the sensor that this period's vote against the
-    lateral accelerometer names (:func:`_period_vote`), then, for a sustained change, the
-    monitor's 1 s vote (:func:`fusion.plausibility.heading_drift_culprit`): the gyro is a
+    other moved (``encoder_stopped``); a gyro that did what it never does in normal
+    operation (:func:`_gyro_misbehaved`); for a sustained change (the CUSUM's alarm, not
+    the NIS's) whose innovations over the last ``SHAPE_UPDATES`` updates *stepped* and
+    stayed, with strong evidence (:func:`fusion.change_detection.step_or_ramp`, BIC >
+    ``_SHAPE_STRONG_BIC``), the gyro;
+    the sensor that this period's vote against the lateral accelerometer names
+    (:func:`_period_vote`), then, for a sustained change, the monitor's 1 s vote
+    (:func:`fusion.plausibility.heading_drift_culprit`): the gyro is a
     ``gyro_bias_change`` (its text says when the gyro's value has not moved for
-    ``_FROZEN_TICKS`` ticks: frozen, or dead); else the wheels (``wheel_slip``, or
-    ``sustained_wheel_slip`` from the CUSUM). A heading disagreement says that one wheel ran
+    ``_FROZEN_TICKS`` ticks: frozen, or dead), unless the change is strongly a *ramp*
+    that grows (a discrepancy the filter is absorbing shrinks instead);
+    else the wheels (``wheel_slip``, or ``sustained_wheel_slip`` from the CUSUM).
+
+    Why the shape names a sensor: a wheel's reading changes in bursts (slip, a bump: the
+    transient alarms) or steadily (a tyre losing pressure, wear, load: a ramp in the
+    heading rate), while a gyro's bias jumps (a shock, a power or temperature transient)
+    and stays. At the robot's 1 m/s the lateral accelerometer's a_y / v is off in common
+    mode by up to +-0.6 deg/s (bench.diagnosis: a +1.0 deg/s bias step read as "gyro
+    +0.36, wheels -0.82"), so its vote is the weaker witness and yields to a strong shape
+    either way (bench.diagnosis, 20 draws each: bias steps named right 6 -> 10, tyres
+    17 -> 17). A heading disagreement says that one wheel ran
     ahead *or* the other behind; the wheels' *mean* travel tells which (the wheel that read
     e more moves it by +e/2, the other reading e less by -e/2):
 
@@ -1839,9 +1868,7 @@ def _heading_alarm(
             stats = stats._replace(along_variance=_learnt_variance(stats.along_variance, along, n))
         if math.isfinite(along_change):
             stats = stats._replace(
-                along_change_variance=_learnt_variance(
-                    stats.along_change_variance, along_change, n
-                )
+                along_change_variance=_learnt_variance(stats.along_change_variance, along_change, n)
             )
         stats = stats._replace(
             gyro_step_normal_rps=max(stats.gyro_step_normal_rps, evidence.gyro_step_rps),
@@ -1879,13 +1906,19 @@ def _heading_alarm(
     resolution = params.wheel_resolution_m
     extra_m = abs(nu) * track
     if verdict.sustained:
-        vote, moved, vote_words = _period_vote(
-            evidence, watch, consts.period_ticks, excursion=True
-        )
+        vote, moved, vote_words = _period_vote(evidence, watch, consts.period_ticks, excursion=True)
         if vote is None and watch is not None:
             vote, moved, vote_words = plausibility.heading_drift_culprit(watch)
     else:
         vote, moved, vote_words = _period_vote(evidence, watch, consts.period_ticks)
+    # a sustained change's shape: a step or a ramp (None when the update's NIS alone
+    # raised the alarm too: a jump of the heading itself, a bump, steps the innovation
+    # as well); the innovations' learnt lag-1 correlation whitens the fit (step_or_ramp)
+    shape = (
+        step_or_ramp(evidence.recent_innovations, stats.residual_lag1 / stats.residual_power)
+        if verdict.sustained and not verdict.transient
+        else None
+    )
     if (left_still and nu > 0) or (right_still and nu < 0):
         component = "left_wheel" if left_still else "right_wheel"
         other = "right_wheel" if left_still else "left_wheel"
@@ -1901,7 +1934,22 @@ def _heading_alarm(
         size, unit = misbehaved
         what = f"the gyro: {unit}"
         unit = "deg/s"
-    elif vote == "gyro":
+    elif shape is not None and shape.bic > _SHAPE_STRONG_BIC:
+        # no sensor named by the lateral accelerometer: the change's shape decides
+        cause, component = "gyro_bias_change", "gyro"
+        recent = evidence.recent_innovations
+        jump = float(np.mean(recent[shape.at :]) - np.mean(recent[: shape.at]))
+        size, unit = math.degrees(-jump / period_s), "deg/s"
+        what = (
+            f"the gyro: Eq. 11's innovation stepped by {1000 * jump:+.2f} mrad "
+            f"{(len(recent) - shape.at) * period_s:.1f} s ago and stayed (a step, not a "
+            f"ramp: BIC {shape.bic:+.1f} over the last {len(recent)} updates), a bias "
+            f"step of about {size:+.2f} deg/s; a wheel's reading drifts (tyre, load) or "
+            "slips in bursts" + (f"; {vote_words}" if vote_words else "")
+        )
+    elif vote == "gyro" and not (
+        shape is not None and shape.bic < -_SHAPE_STRONG_BIC and shape.slope * nu > 0.0
+    ):
         cause, component = "gyro_bias_change", "gyro"
         size, unit = math.degrees(moved), "deg/s"
         what = f"the gyro: its rate moved {size:+.2f} deg/s ({vote_words})"
@@ -1941,8 +1989,7 @@ def _heading_alarm(
         what = (
             f"the {component.replace('_', ' ')} ran {1000 * extra_m:.1f} mm ({size:.1f} % of "
             f"its {100 * travel[component]:.1f} cm) {direction} the gyro's turn over the last "
-            f"{period_s:.2f} s ({kind}; {side})"
-            + (f"; {vote_words}" if vote_words else "")
+            f"{period_s:.2f} s ({kind}; {side})" + (f"; {vote_words}" if vote_words else "")
         )
     open_events, ev = open_events.open(
         cause, _HEADING_SOURCE, t_ns, f"{what}; {proof}", component, size, unit

@@ -16,6 +16,7 @@ from fusion.change_detection import (
     alarm_threshold,
     cusum_threshold_for_run_length,
     siegmund_run_length,
+    step_or_ramp,
 )
 from fusion.error_model import AlarmEvidence, _gyro_misbehaved
 
@@ -183,3 +184,45 @@ def test_the_gyro_is_suspected_only_for_what_it_never_did_normally() -> None:
     assert _gyro_misbehaved(_gyro_evidence(0.0, frozen=250), bus, -0.01, 0.1) is None
     # nothing before the gyro has been seen to move at all
     assert _gyro_misbehaved(_gyro_evidence(+1.0), AlarmStatistics(), -0.01, 0.1) is None
+
+
+def test_the_shape_of_a_sustained_change_tells_a_step_from_a_ramp() -> None:
+    rng = np.random.default_rng(7)
+    noise = rng.normal(0.0, 0.5, 20)
+    step = np.where(np.arange(20) >= 12, -2.0, 0.0) + noise
+    shape = step_or_ramp(step.tolist())
+    assert shape.kind == "step" and shape.bic > 6.0 and shape.at == 12
+    ramp = -0.2 * np.arange(20) + noise  # the same rise in total, steadily
+    shape = step_or_ramp(ramp.tolist())
+    assert shape.kind == "ramp" and shape.bic < 0.0 and shape.slope < 0.0
+    # pure noise: no strong evidence of a step
+    assert step_or_ramp(noise.tolist())[1] < 6.0
+    assert step_or_ramp([0.0, 1.0, 0.0]) == ("ramp", 0.0, 0, 0.0)  # too few to tell
+    # correlated noise (AR(1), rho 0.8) wanders: to a white-noise fit this draw is a
+    # strong step; with the correlation stated, it is not
+    e = np.random.default_rng(8).normal(0.0, 1.0, 20)
+    wander = np.zeros(20)
+    for k in range(1, 20):
+        wander[k] = 0.8 * wander[k - 1] + e[k]
+    assert step_or_ramp(wander.tolist())[1] > 6.0
+    assert step_or_ramp(wander.tolist(), rho=0.8)[1] < 6.0
+    # a real step stays a step when whitened
+    assert step_or_ramp((step * 2.0).tolist(), rho=0.8)[0] == "step"
+
+
+@pytest.mark.parametrize("run", [1, 5])
+def test_a_gyro_bias_step_the_accelerometer_cannot_attribute_is_named_by_its_shape(
+    run: int,
+) -> None:
+    # bench.diagnosis's own draws for these gyro_bias_step runs (-1.1 and -1.4 deg/s in
+    # the right turn): the lateral accelerometer's vote abstains or points at the
+    # wheels, and these runs blamed a wheel before; Eq. 11's innovation stepped and
+    # stayed (a tyre losing radius makes a ramp)
+    from bench import diagnosis
+
+    rng = np.random.default_rng([run, diagnosis.CLASSES.index("gyro_bias_step")])
+    case = diagnosis.simulate_case("gyro_bias_step", run, rng)
+    first = case["first_alarm"]
+    assert first is not None and case["latency_s"] <= 1.0
+    assert (first["cause"], first["component"]) == ("gyro_bias_change", "gyro"), first["text"]
+    assert "a step, not a ramp" in first["text"]
