@@ -376,10 +376,13 @@ def alarm_step(
     return new, AlarmVerdict(transient, sustained, threshold, residual, *shown)
 
 
-SHAPE_UPDATES = 20
-"""updates (2 s at 10 Hz) over which :func:`step_or_ramp` judges a sustained change: the
-sustained alarms of Eq. 11 fire 0.5-4 s after a change began, so the window holds its
-onset and the updates before it"""
+SHAPE_UPDATES = 60
+"""updates (6 s at 10 Hz) of innovations kept for :func:`step_or_ramp`: the sustained
+alarms of Eq. 11 fire 0.5-4.5 s after a change began"""
+SHAPE_BEFORE_UPDATES = 10
+"""the window judged: from this many updates (1 s) before the CUSUM that fired last left
+zero, Page's estimate of when the change began, to the alarm: the change's onset and
+what came before it"""
 
 
 def _prais_winsten(columns: np.ndarray, rho: float) -> np.ndarray:

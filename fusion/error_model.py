@@ -57,6 +57,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from fusion import kalman, plausibility
 from fusion.change_detection import (
+    SHAPE_BEFORE_UPDATES,
     SHAPE_UPDATES,
     AlarmStatistics,
     ChangeEvent,
@@ -510,6 +511,8 @@ class AlarmEvidence(NamedTuple):
     previous_along_m: float = math.nan  # the previous period's along_m, if it had every tick
     previous_along_ticks: int = 0
     recent_innovations: tuple[float, ...] = ()  # Eq. 11's last SHAPE_UPDATES in motion, rad
+    cusum_positive_updates: int = 0  # updates since the alarm's CUSUM g+ was last zero
+    cusum_negative_updates: int = 0  # ... and g-
 
     def next_period(self, excursion: bool) -> AlarmEvidence:
         """The run counters only (a new update period), and the excursion's sums while
@@ -527,6 +530,8 @@ class AlarmEvidence(NamedTuple):
             excursion_gyro_rps=self.excursion_gyro_rps if excursion else 0.0,
             excursion_wheels_rps=self.excursion_wheels_rps if excursion else 0.0,
             recent_innovations=self.recent_innovations,
+            cusum_positive_updates=self.cusum_positive_updates,
+            cusum_negative_updates=self.cusum_negative_updates,
         )
 
 
@@ -1341,6 +1346,14 @@ def step(
                     evidence,
                     watch,
                 )
+                evidence = evidence._replace(
+                    cusum_positive_updates=evidence.cusum_positive_updates + 1
+                    if heading_alarm.positive > 0.0
+                    else 0,
+                    cusum_negative_updates=evidence.cusum_negative_updates + 1
+                    if heading_alarm.negative > 0.0
+                    else 0,
+                )
             elif st.source == "zero_velocity":
                 open_events, rest_alarm, rest_alarm_clear = _rest_gyro_alarm(
                     consts, st, at_rest, rest_alarm, rest_alarm_clear, open_events, events
@@ -1670,6 +1683,8 @@ def _alarm_evidence(
         ev.previous_along_m,
         ev.previous_along_ticks,
         ev.recent_innovations,
+        ev.cusum_positive_updates,
+        ev.cusum_negative_updates,
     )
 
 
@@ -1801,10 +1816,10 @@ def _heading_alarm(
     Which component, in this order: a wheel that read no motion on its last ticks while the
     other moved (``encoder_stopped``); a gyro that did what it never does in normal
     operation (:func:`_gyro_misbehaved`); for a sustained change (the CUSUM's alarm, not
-    the NIS's) whose innovations over the last ``SHAPE_UPDATES`` updates *stepped* and
-    stayed, with strong evidence (:func:`fusion.change_detection.step_or_ramp`, BIC >
-    ``_SHAPE_STRONG_BIC``), the gyro;
-    the sensor that this period's vote against the lateral accelerometer names
+    the NIS's) whose innovations from ``SHAPE_BEFORE_UPDATES`` updates before the change
+    began (Page's estimate: the firing CUSUM's last zero) *stepped* and stayed, with strong
+    evidence (:func:`fusion.change_detection.step_or_ramp`, BIC > ``_SHAPE_STRONG_BIC``),
+    the gyro; the sensor that this period's vote against the lateral accelerometer names
     (:func:`_period_vote`), then, for a sustained change, the monitor's 1 s vote
     (:func:`fusion.plausibility.heading_drift_culprit`): the gyro is a
     ``gyro_bias_change`` (its text says when the gyro's value has not moved for
@@ -1914,11 +1929,17 @@ def _heading_alarm(
     # a sustained change's shape: a step or a ramp (None when the update's NIS alone
     # raised the alarm too: a jump of the heading itself, a bump, steps the innovation
     # as well); the innovations' learnt lag-1 correlation whitens the fit (step_or_ramp)
-    shape = (
-        step_or_ramp(evidence.recent_innovations, stats.residual_lag1 / stats.residual_power)
-        if verdict.sustained and not verdict.transient
-        else None
-    )
+    recent = evidence.recent_innovations
+    if verdict.sustained and not verdict.transient:
+        run = (
+            evidence.cusum_positive_updates
+            if verdict.cusum_positive >= verdict.cusum_negative
+            else evidence.cusum_negative_updates
+        )
+        recent = recent[-(run + 1 + SHAPE_BEFORE_UPDATES) :]
+        shape = step_or_ramp(recent, stats.residual_lag1 / stats.residual_power)
+    else:
+        shape = None
     if (left_still and nu > 0) or (right_still and nu < 0):
         component = "left_wheel" if left_still else "right_wheel"
         other = "right_wheel" if left_still else "left_wheel"
@@ -1937,7 +1958,6 @@ def _heading_alarm(
     elif shape is not None and shape.bic > _SHAPE_STRONG_BIC:
         # no sensor named by the lateral accelerometer: the change's shape decides
         cause, component = "gyro_bias_change", "gyro"
-        recent = evidence.recent_innovations
         jump = float(np.mean(recent[shape.at :]) - np.mean(recent[: shape.at]))
         size, unit = math.degrees(-jump / period_s), "deg/s"
         what = (
