@@ -419,10 +419,11 @@ def step_or_ramp(values: Sequence[float], rho: float = 0.0) -> Shape:
     side of the best change point (three parameters), against a straight line (two). The
     Bayesian information criterion prefers the step when n ln(SSE_line / SSE_step) >
     ln n, the extra parameter's price; beyond +-6 the evidence counts as strong (Kass &
-    Raftery 1995). The whitening matters: Eq. 11's innovations are correlated (rho
-    0.6-0.9 learnt on the simulator), and to a white-noise fit a slow wander looks like
-    a step (with rho 0.7, |BIC| > 6 "step" on 21 % of pure-noise windows of 20; whitened,
-    on 1 %). Fewer than six values give ("ramp", 0, 0, 0): too few to tell."""
+    Raftery 1995). The whitening matters: Eq. 11's innovations are correlated (the alarm
+    statistics learn rho 0.1-0.2 on the simulator's drives; more where the model errs
+    longer), and to a white-noise fit a slow wander looks like a step (an AR(1) of rho
+    0.7: BIC > 6 on 21 % of pure-noise windows of 20 unwhitened, 2.7 % whitened). Fewer
+    than six values give ("ramp", 0, 0, 0): too few to tell."""
     n = len(values)
     if n < 6:
         return Shape("ramp", 0.0, 0, 0.0)

@@ -1834,7 +1834,7 @@ def _heading_alarm(
     mode by up to +-0.6 deg/s (bench.diagnosis: a +1.0 deg/s bias step read as "gyro
     +0.36, wheels -0.82"), so its vote is the weaker witness and yields to a strong shape
     either way (bench.diagnosis, 20 draws each: bias steps named right 6 -> 10, tyres
-    17 -> 17). A heading disagreement says that one wheel ran
+    17 -> 19). A heading disagreement says that one wheel ran
     ahead *or* the other behind; the wheels' *mean* travel tells which (the wheel that read
     e more moves it by +e/2, the other reading e less by -e/2):
 
@@ -1956,7 +1956,8 @@ def _heading_alarm(
         what = f"the gyro: {unit}"
         unit = "deg/s"
     elif shape is not None and shape.bic > _SHAPE_STRONG_BIC:
-        # no sensor named by the lateral accelerometer: the change's shape decides
+        # a strong step names the gyro before the lateral accelerometer's vote does (the
+        # weaker witness at the robot's speeds, see the docstring)
         cause, component = "gyro_bias_change", "gyro"
         jump = float(np.mean(recent[shape.at :]) - np.mean(recent[: shape.at]))
         size, unit = math.degrees(-jump / period_s), "deg/s"
