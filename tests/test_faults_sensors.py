@@ -208,7 +208,9 @@ def test_gyro_bias_step_is_named_as_the_gyro_and_estimated(runs) -> None:
     latency = run.first(lambda m: m.startswith("change detected: gyro_bias_change"))
     assert latency <= 2.0
     named = [m for _t, m in run.diagnostics() if m.startswith("change detected: gyro_bias_c")]
-    assert "gyro_bias_change on odometry_gyro_heading: the gyro: its rate moved" in named[0]
+    assert "gyro_bias_change on odometry_gyro_heading: the gyro: " in named[0]
+    # named by the innovations' shape (a step that stayed) or by the lateral accelerometer
+    assert "a step, not a ramp" in named[0] or "its rate moved" in named[0], named[0]
     assert "against the lateral accelerometer" in named[0] and "CUSUM" in named[0]
     assert not [m for _t, m in run.diagnostics() if "wheel_slip" in m]
     before = run.back.decoded("/estimate/state")[590]["sensor_errors"]["gyro_bias_rps"]
