@@ -63,6 +63,7 @@ from services.config import (
     to_toml,
 )
 from services.emulators import Companion
+from services.heap import HeapTrimmer, fix_mmap_threshold
 from services.live import LiveServer
 from services.sd_notify import Notifier
 from services.truth import TruthFileError, TruthTrack, load_truth
@@ -266,6 +267,8 @@ class Daemon:
         self.bus_faults = 0
         self._stall_at_read, self._stall_s = _test_stall_from_env()
         self._reads = 0
+        self._heap_trimmer = HeapTrimmer()
+        """started at READY: returns the run's freed C-heap pages (services.heap)"""
 
     # -- setup -------------------------------------------------------------------------
 
@@ -323,6 +326,7 @@ class Daemon:
             with contextlib.suppress(NotImplementedError, RuntimeError):
                 loop.add_signal_handler(signum, self.request_stop, signal.Signals(signum).name)
         sys.setswitchinterval(cfg.daq.gil_switch_interval_ms / 1000.0)
+        fix_mmap_threshold()  # large buffers stay mappings of their own (services.heap)
         if cfg.daq.realtime_priority is not None:
             # before any thread starts: they inherit the policy
             try:
@@ -891,6 +895,8 @@ class Daemon:
                 # (three 10 ms slots); frozen, it walks only what the run allocates later
                 # (gc.freeze, CPython's documented way to exempt long-lived objects).
                 gc.freeze()
+                # and from here on, the heap pages the run frees go back to the system
+                self._heap_trimmer.start()
             if wd_interval_ns is not None and now - last_ping >= wd_interval_ns:
                 fresh = last_fused_ns and now - last_fused_ns < wd_interval_ns
                 if fresh:
@@ -961,6 +967,7 @@ class Daemon:
             except (HalError, OSError) as exc:
                 log.error("stopping the emulator: %s", exc)
         self._hal_pool.shutdown(wait=False, cancel_futures=True)
+        self._heap_trimmer.stop()
         if self.sink is not None and self._diag_inbox:
             records = []
             off = self._wall.offset_ns
