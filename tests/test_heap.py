@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import platform
 import subprocess
 import sys
@@ -99,13 +100,18 @@ print(libc.mallinfo2().hblks - before)
 def test_a_fixed_mmap_threshold_keeps_large_buffers_out_of_the_arenas(
     mode: str, mapped: int
 ) -> None:
-    # in a fresh interpreter: mallopt changes the whole process
+    # in a fresh interpreter: mallopt changes the whole process. Without glibc's MALLOC_*
+    # variables: any of them turns the dynamic threshold off (and Dask's nanny puts
+    # MALLOC_TRIM_THRESHOLD_ into os.environ of the process that starts a LocalCluster,
+    # as the fleet tests do in this one)
+    env = {k: v for k, v in os.environ.items() if not k.startswith("MALLOC_")}
     out = subprocess.run(
         [sys.executable, "-c", _MMAPPED_AFTER_A_LARGE_FREE, mode],
         capture_output=True,
         text=True,
         check=True,
         cwd=Path(__file__).resolve().parents[1],
+        env=env,
     )
     # a 200 KiB buffer after a 4 MiB one was freed: its own mapping only when fixed
     assert int(out.stdout.strip()) == mapped, out
