@@ -132,3 +132,10 @@ class HeapTrimmer:
         self._stop.set()
         if self._thread is not None:
             self._thread.join(timeout)
+            s = self.stats
+            log.debug(
+                "heap trims: %d (%d gave memory back), the longest %.2f ms",
+                s.trims,
+                s.released,
+                s.longest_ms,
+            )
