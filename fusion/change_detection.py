@@ -260,6 +260,8 @@ class AlarmStatistics(NamedTuple):
     gyro_step_normal_rps: float = 0.0  # the caller's: the largest one-tick gyro change
     gyro_frozen_normal_ticks: int = 0  # ... and longest run of an unchanged gyro value
     along_change_variance: float = math.nan  # the caller's: spread of its period-to-period change
+    positive_run: int = 0  # updates in motion since g+ was last zero (Page's change time)
+    negative_run: int = 0  # ... and g-
 
 
 class AlarmVerdict(NamedTuple):
@@ -272,6 +274,9 @@ class AlarmVerdict(NamedTuple):
     residual: float
     cusum_positive: float
     cusum_negative: float
+    cusum_run: int = 0
+    """updates since the larger CUSUM side last left zero, this one included: Page's
+    estimate of how long ago a change began"""
 
 
 def alarm_threshold(stats: AlarmStatistics, alpha: float) -> float:
@@ -326,8 +331,12 @@ def alarm_step(
     neg = max(0.0, stats.negative - white - CUSUM_DRIFT_K)
     sustained = pos > h or neg > h
     shown = (pos, neg)
+    positive_run = stats.positive_run + 1 if pos > 0.0 else 0
+    negative_run = stats.negative_run + 1 if neg > 0.0 else 0
+    run = positive_run if pos >= neg else negative_run
     if sustained:
         pos = neg = 0.0
+        positive_run = negative_run = 0
     # learn what is normal (an alarm enters censored at the threshold); not while the
     # CUSUM is climbing (beyond a quarter of h): a drift being tested is no sample of the
     # normal scale or correlation (learnt from, it would hide itself)
@@ -372,8 +381,10 @@ def alarm_step(
         stats.gyro_step_normal_rps,
         stats.gyro_frozen_normal_ticks,
         stats.along_change_variance,
+        positive_run,
+        negative_run,
     )
-    return new, AlarmVerdict(transient, sustained, threshold, residual, *shown)
+    return new, AlarmVerdict(transient, sustained, threshold, residual, *shown, run)
 
 
 SHAPE_UPDATES = 60

@@ -511,8 +511,6 @@ class AlarmEvidence(NamedTuple):
     previous_along_m: float = math.nan  # the previous period's along_m, if it had every tick
     previous_along_ticks: int = 0
     recent_innovations: tuple[float, ...] = ()  # Eq. 11's last SHAPE_UPDATES in motion, rad
-    cusum_positive_updates: int = 0  # updates since the alarm's CUSUM g+ was last zero
-    cusum_negative_updates: int = 0  # ... and g-
 
     def next_period(self, excursion: bool) -> AlarmEvidence:
         """The run counters only (a new update period), and the excursion's sums while
@@ -530,8 +528,6 @@ class AlarmEvidence(NamedTuple):
             excursion_gyro_rps=self.excursion_gyro_rps if excursion else 0.0,
             excursion_wheels_rps=self.excursion_wheels_rps if excursion else 0.0,
             recent_innovations=self.recent_innovations,
-            cusum_positive_updates=self.cusum_positive_updates,
-            cusum_negative_updates=self.cusum_negative_updates,
         )
 
 
@@ -1346,14 +1342,6 @@ def step(
                     evidence,
                     watch,
                 )
-                evidence = evidence._replace(
-                    cusum_positive_updates=evidence.cusum_positive_updates + 1
-                    if heading_alarm.positive > 0.0
-                    else 0,
-                    cusum_negative_updates=evidence.cusum_negative_updates + 1
-                    if heading_alarm.negative > 0.0
-                    else 0,
-                )
             elif st.source == "zero_velocity":
                 open_events, rest_alarm, rest_alarm_clear = _rest_gyro_alarm(
                     consts, st, at_rest, rest_alarm, rest_alarm_clear, open_events, events
@@ -1683,8 +1671,6 @@ def _alarm_evidence(
         ev.previous_along_m,
         ev.previous_along_ticks,
         ev.recent_innovations,
-        ev.cusum_positive_updates,
-        ev.cusum_negative_updates,
     )
 
 
@@ -1931,12 +1917,7 @@ def _heading_alarm(
     # as well); the innovations' learnt lag-1 correlation whitens the fit (step_or_ramp)
     recent = evidence.recent_innovations
     if verdict.sustained and not verdict.transient:
-        run = (
-            evidence.cusum_positive_updates
-            if verdict.cusum_positive >= verdict.cusum_negative
-            else evidence.cusum_negative_updates
-        )
-        recent = recent[-(run + 1 + SHAPE_BEFORE_UPDATES) :]
+        recent = recent[-(verdict.cusum_run + SHAPE_BEFORE_UPDATES) :]
         shape = step_or_ramp(recent, stats.residual_lag1 / stats.residual_power)
     else:
         shape = None
