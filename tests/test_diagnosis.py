@@ -5,6 +5,7 @@ it at scale)."""
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import numpy as np
 import pytest
@@ -142,15 +143,20 @@ def test_a_gyro_that_dies_in_a_turn_is_named_as_the_gyro(simulate) -> None:
     assert "jumped" in first["text"] and "normal operation" in first["text"]
 
 
+def _bench_draw(kind: str, run: int) -> dict[str, Any]:
+    """bench.diagnosis's own case ``run`` of class ``kind`` (its seeds: the same event)."""
+    from bench import diagnosis
+
+    rng = np.random.default_rng([run, diagnosis.CLASSES.index(kind)])
+    return diagnosis.simulate_case(kind, run, rng)
+
+
 @pytest.mark.parametrize("run", [5, 15])
 def test_a_gyro_frozen_mid_drive_is_named_once_its_prefiltered_value_settles(run) -> None:
     # bench.diagnosis's own draws for these gyro_stuck runs: Eq. 11 fails ~0.1 s after the
     # freeze, when the prefiltered value of the frozen code has settled to a tenth of a
     # code but not yet to a hundredth (these runs named a wheel before)
-    from bench import diagnosis
-
-    rng = np.random.default_rng([run, diagnosis.CLASSES.index("gyro_stuck")])
-    case = diagnosis.simulate_case("gyro_stuck", run, rng)
+    case = _bench_draw("gyro_stuck", run)
     first = case["first_alarm"]
     assert first is not None and case["latency_s"] <= 0.3
     assert (first["cause"], first["component"]) == ("gyro_bias_change", "gyro"), first["text"]
@@ -218,10 +224,7 @@ def test_a_gyro_bias_step_the_accelerometer_cannot_attribute_is_named_by_its_sha
     # the right turn): the lateral accelerometer's vote abstains or points at the
     # wheels, and these runs blamed a wheel before; Eq. 11's innovation stepped and
     # stayed (a tyre losing radius makes a ramp). Detected within the bench's 5 s grace.
-    from bench import diagnosis
-
-    rng = np.random.default_rng([run, diagnosis.CLASSES.index("gyro_bias_step")])
-    case = diagnosis.simulate_case("gyro_bias_step", run, rng)
+    case = _bench_draw("gyro_bias_step", run)
     first = case["first_alarm"]
     assert first is not None and case["latency_s"] <= 5.0
     assert (first["cause"], first["component"]) == ("gyro_bias_change", "gyro"), first["text"]
