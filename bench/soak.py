@@ -34,7 +34,11 @@ reports what it measured:
   ``/daq/timing`` over all files: every slot index 0..last is either a tick record or a
   recorded missed slot, except the ticks that fell into disk-full windows (counted by the
   daemon as lost); ticks unaccounted for outside those windows must be 0;
-- faults reported in ``/diagnostics`` by kind.
+- faults reported in ``/diagnostics`` by kind;
+- who missed the missed ticks: one :mod:`bench.stall_witness` per CPU runs beside the
+  daemon, a priority above it; a missed-slot burst during which every CPU's witness was
+  silent too is a machine-wide stall (nothing at the daemon's priority could run), the
+  rest are the daemon's own (``stalls``: ``missed_own``, ``missed_in_machine_stalls``).
 
 ``--tracemalloc DIR`` runs the daemon under :mod:`bench.memtrace` (tracemalloc from one
 minute in, ``--trace-frames`` frames, a snapshot every minute into ``DIR``, with RSS, the
@@ -63,6 +67,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+from bench.stall_witness import Witnesses, attribute
 from services.config import default_document, to_toml
 
 WATCHDOG_USEC = 2_000_000
@@ -186,8 +191,9 @@ def set_fsize_limit(pid: int, soft: int) -> None:
     resource.prlimit(pid, resource.RLIMIT_FSIZE, (soft, resource.RLIM_INFINITY))
 
 
-def check_files(out_dir: Path) -> dict[str, Any]:
-    """Read every MCAP file back (see the module docstring)."""
+def check_files(out_dir: Path, period_ns: int) -> dict[str, Any]:
+    """Read every MCAP file back (see the module docstring); ``missed_bursts``: each tick's
+    missed slots as (slots, first missed deadline, the tick's wake), monotonic ns."""
     from mcap.exceptions import McapError
     from mcap.reader import make_reader
     from mcap.records import Channel, Footer, Message
@@ -205,6 +211,7 @@ def check_files(out_dir: Path) -> dict[str, Any]:
         "bytes": sum(f.stat().st_size for f in files),
     }
     slots: set[int] = set()
+    bursts: list[tuple[int, int, int]] = []
     diagnostics: collections.Counter[str] = collections.Counter()
     for path in files:
         if path.stat().st_size == 0:
@@ -226,6 +233,10 @@ def check_files(out_dir: Path) -> dict[str, Any]:
                             doc = json.loads(record.data)
                             slots.add(doc["tick"])
                             slots.update(doc["missed_slots"])
+                            if doc["missed_slots"]:
+                                behind = doc["tick"] - doc["missed_slots"][0]
+                                first_due = doc["deadline_ns"] - behind * period_ns
+                                bursts.append((len(doc["missed_slots"]), first_due, doc["wake_ns"]))
                         elif topic == "/diagnostics":
                             doc = json.loads(record.data)
                             diagnostics[doc.get("name", "?")] += 1
@@ -251,6 +262,7 @@ def check_files(out_dir: Path) -> dict[str, Any]:
     report["last_slot"] = last
     report["slots_unaccounted"] = sorted(set(range(last + 1)) - slots)
     report["diagnostics_by_source"] = dict(diagnostics)
+    report["missed_bursts"] = bursts
     return report
 
 
@@ -285,6 +297,7 @@ def run(
         cmd += ["run", "--config", str(config)]
         cmd += ["--json", str(summary_path)]
         stderr_path = work / "stderr.txt"
+        witnesses = Witnesses.start(work)
         with stderr_path.open("w") as stderr:
             proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=stderr, text=True)
             rss: list[tuple[float, float]] = []
@@ -330,9 +343,11 @@ def run(
                     proc.kill()
                     proc.communicate()
                 notify.drain()
+                witnessed = witnesses.stop()
         err_text = stderr_path.read_text()
         summary = json.loads(summary_path.read_text()) if summary_path.exists() else {}
-        files = check_files(out_dir)
+        files = check_files(out_dir, round(1e9 / float(doc["daq"]["rate_hz"])))
+    stalls = attribute(files.pop("missed_bursts"), witnessed)
     at_ready = rss[0][1] if rss else float("nan")
     after_warmup = next((v for t, v in rss if t >= 60.0), at_ready)
     at_end = rss[-1][1] if rss else float("nan")
@@ -343,6 +358,7 @@ def run(
         "ticks": summary.get("ticks"),
         "missed_ticks": summary.get("missed"),
         "missed_indices_first": summary.get("missed_indices", [])[:20],
+        "stalls": stalls,
         "late_ticks": summary.get("late"),
         "overruns": summary.get("overruns"),
         "lateness_p50_ms": summary.get("lateness_p50_ms"),
@@ -417,6 +433,11 @@ def _print(r: dict[str, Any], out: Any) -> None:
         f"soak: {r['minutes']:g} min, seed {r['seed']}, exit status {r['exit_status']}",
         f"  ticks            {r['ticks']}, missed {r['missed_ticks']}, late {r['late_ticks']}, "
         f"overruns {r['overruns']}",
+        f"  missed ticks     {r['stalls']['missed_own']} the daemon's own, "
+        f"{r['stalls']['missed_in_machine_stalls']} in machine-wide stalls (every CPU's "
+        f"witness silent: {r['stalls']['machine_stalls']} stalls, longest "
+        f"{r['stalls']['machine_stall_longest_ms']} ms; witnesses "
+        f"{', '.join(r['stalls']['witness_policies'])})",
         f"  lateness         p50 {_ms(r['lateness_p50_ms'])}, p99 {_ms(r['lateness_p99_ms'])}, "
         f"max {_ms(r['lateness_max_ms'])}",
         f"  CPU              {r['cpu_percent']:.1f} % of one core",

@@ -6,13 +6,17 @@ window, no traceback) must pass and the JSON must carry the interface's figures.
 from __future__ import annotations
 
 import json
+import os
+import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 from types import SimpleNamespace
 
 import pytest
 
+from bench.stall_witness import Witnesses, attribute
 from tests.daemon_helpers import ROOT, posd_env
 
 
@@ -38,6 +42,42 @@ def test_short_soak_passes_its_own_checks(tmp_path: Path) -> None:
     assert result["ticks_unaccounted_outside_disk_full_windows"] == 0
     assert result["ticks"] >= 0.34 * 60 * 100 * 0.8
     assert "verdict" in proc.stdout
+    stalls = result["stalls"]  # every missed slot is either the machine's or the daemon's
+    assert stalls["missed_own"] + stalls["missed_in_machine_stalls"] == result["missed_ticks"]
+    assert len(stalls["witness_policies"]) == len(os.sched_getaffinity(0))
+
+
+def test_a_stopped_witness_records_its_gap_and_one_cpu_alone_is_no_machine_stall(
+    tmp_path: Path,
+) -> None:
+    """A witness held (SIGSTOP) for 0.3 s records a gap covering the hold; a missed burst
+    inside it counts as machine-wide only if every CPU's witness was silent then."""
+    witnesses = Witnesses.start(tmp_path)
+    time.sleep(1.0)  # the interpreters are up and watching
+    proc = witnesses.processes[0][1]
+    held_from = time.monotonic_ns()
+    proc.send_signal(signal.SIGSTOP)
+    time.sleep(0.3)
+    proc.send_signal(signal.SIGCONT)
+    held_to = time.monotonic_ns()
+    time.sleep(0.2)
+    docs = witnesses.stop()
+    assert len(docs) == len(os.sched_getaffinity(0))
+    assert any(
+        a <= held_from + 10_000_000 and b >= held_to - 10_000_000 for a, b in docs[0]["gaps_ns"]
+    )
+    burst = (5, held_from + 50_000_000, held_from + 100_000_000)
+    verdict = attribute([burst], docs)
+    if len(docs) == 1:
+        assert verdict["missed_in_machine_stalls"] == 5
+    else:  # the other witnesses ran through the hold (unless the machine stalled too)
+        silent_elsewhere = all(
+            any(a < burst[2] and b > burst[1] for a, b in d["gaps_ns"]) for d in docs[1:]
+        )
+        assert verdict["missed_own"] == (0 if silent_elsewhere else 5)
+    both = [{"gaps_ns": [[0, 100]], "policy": "x"}, {"gaps_ns": [[50, 150]], "policy": "x"}]
+    assert attribute([(3, 60, 90), (2, 120, 140)], both)["missed_in_machine_stalls"] == 3
+    assert attribute([(3, 60, 90), (2, 120, 140)], both)["machine_stalls"] == 1
 
 
 def test_closed_change_events_are_bounded(monkeypatch: pytest.MonkeyPatch) -> None:
