@@ -735,7 +735,10 @@ def test_spoofed_frame_times_stay_near_their_receive_time() -> None:
             )
         stats = r.backend.stats()
         assert "time_faults" in r.backend.fault_counters
-        assert 0 < stats["time_faults"] <= spoofed
+        # a genuine frame is a time fault too when this test was held longer than the
+        # window between stamping it and its receipt (a loaded machine): allowed for
+        held = sum(1 for _first, before, after in bounds if after - before > window_ns)
+        assert 0 < stats["time_faults"] <= spoofed + 2 * held, (stats["time_faults"], held)
         genuine = [u for u in updates if u.role == "yaw_rate"]
         assert len(genuine) == 120
         # the genuine frames' stamps are their MCU times on the receive clock: 1 us
