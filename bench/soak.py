@@ -38,7 +38,9 @@ reports what it measured:
 - who missed the missed ticks: one :mod:`bench.stall_witness` per CPU runs beside the
   daemon, a priority above it; a missed-slot burst during which every CPU's witness was
   silent too is a machine-wide stall (nothing at the daemon's priority could run), the
-  rest are the daemon's own (``stalls``: ``missed_own``, ``missed_in_machine_stalls``).
+  rest as :func:`bench.stall_witness.attribute` sorts them (``stalls``: ``missed_own``,
+  ``missed_in_machine_stalls``, ``missed_in_one_cpu_stalls``, and ``missed_unseen``: in
+  the records a disk-full window lost).
 
 ``--tracemalloc DIR`` runs the daemon under :mod:`bench.memtrace` (tracemalloc from one
 minute in, ``--trace-frames`` frames, a snapshot every minute into ``DIR``, with RSS, the
@@ -348,6 +350,10 @@ def run(
         summary = json.loads(summary_path.read_text()) if summary_path.exists() else {}
         files = check_files(out_dir, round(1e9 / float(doc["daq"]["rate_hz"])))
     stalls = attribute(files.pop("missed_bursts"), witnessed)
+    # the /daq/timing records of ticks lost in a disk-full window carry their missed slots
+    stalls["missed_unseen"] = (summary.get("missed") or 0) - sum(
+        stalls[k] for k in ("missed_in_machine_stalls", "missed_in_one_cpu_stalls", "missed_own")
+    )
     at_ready = rss[0][1] if rss else float("nan")
     after_warmup = next((v for t, v in rss if t >= 60.0), at_ready)
     at_end = rss[-1][1] if rss else float("nan")
@@ -436,7 +442,9 @@ def _print(r: dict[str, Any], out: Any) -> None:
         f"  missed ticks     {r['stalls']['missed_own']} the daemon's own, "
         f"{r['stalls']['missed_in_machine_stalls']} in machine-wide stalls (every CPU's "
         f"witness silent: {r['stalls']['machine_stalls']} stalls, longest "
-        f"{r['stalls']['machine_stall_longest_ms']} ms; witnesses "
+        f"{r['stalls']['machine_stall_longest_ms']} ms), "
+        f"{r['stalls']['missed_in_one_cpu_stalls']} in one-CPU stalls, "
+        f"{r['stalls']['missed_unseen']} in records a disk-full window lost (witnesses "
         f"{', '.join(r['stalls']['witness_policies'])})",
         f"  lateness         p50 {_ms(r['lateness_p50_ms'])}, p99 {_ms(r['lateness_p99_ms'])}, "
         f"max {_ms(r['lateness_max_ms'])}",

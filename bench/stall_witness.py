@@ -14,10 +14,20 @@ slow read), one witness per CPU runs beside it:
   clock of the daemon's ``/daq/timing`` deadlines;
 - its cost: :data:`SLEEP_S` = 2 ms is 500 wakes a second, well under 1 % of a core.
 
-:func:`attribute` then sorts the daemon's missed-slot bursts: a burst is *machine-wide*
-when a witness on every CPU saw a gap overlapping it (then no thread at the daemon's
-priority could have run anywhere), else it is the daemon's own. The soak's target of 0
-missed ticks is judged on the daemon's own; the machine-wide ones are reported beside.
+:func:`attribute` then sorts the daemon's missed-slot bursts by the witnesses' gaps
+covering at least half of each:
+
+- *machine-wide*: covered on every CPU: no thread at the daemon's priority could run
+  anywhere;
+- *one CPU*: covered on one CPU only: the host held that virtual CPU (nothing in the
+  guest below priority 41 can hold a real-time thread off it: the stress-ng load is
+  SCHED_OTHER). It stalls the daemon wherever its tick thread runs: if the tick thread
+  was on that CPU it could not run, and if a daemon thread holding the GIL (the MCAP
+  writer, the HAL worker) was, the tick thread waits for it on the other CPU;
+- *own*: no witness silent: the daemon's own doing (a GC pause, the writer, a slow read).
+
+The soak's target of 0 missed ticks is judged on the daemon's own; the others are
+reported beside it.
 
 ``python -m bench.stall_witness --cpu N --out PATH`` is one witness (until SIGTERM; it
 writes its gaps as JSON at the end).
@@ -112,18 +122,22 @@ class Witnesses:
 def attribute(
     bursts: list[tuple[int, int, int]], witnesses: list[dict[str, Any]]
 ) -> dict[str, Any]:
-    """Sort missed-slot bursts ``(slots, from_ns, to_ns)`` into machine-wide stalls (a gap
-    overlapping the burst on every CPU's witness) and the daemon's own."""
+    """Sort missed-slot bursts ``(slots, from_ns, to_ns)`` by what the witnesses saw: a
+    witness *covers* a burst when its gaps overlap at least half of it; covered on every
+    CPU, a machine-wide stall; on some CPU, a one-CPU stall; on none, the daemon's own."""
+
+    def covered(gaps: list[list[int]], lo: int, hi: int) -> bool:
+        overlap = sum(max(0, min(b, hi) - max(a, lo)) for a, b in gaps)
+        return 2 * overlap >= hi - lo
 
     def overlaps(gaps: list[list[int]], lo: int, hi: int) -> bool:
         return any(a < hi and b > lo for a, b in gaps)
 
-    machine = [
-        b
-        for b in bursts
-        if witnesses and all(overlaps(w["gaps_ns"], b[1], b[2]) for w in witnesses)
-    ]
-    own = [b for b in bursts if b not in machine]
+    kinds: dict[str, list[tuple[int, int, int]]] = {"machine": [], "one_cpu": [], "own": []}
+    for burst in bursts:
+        seen = [covered(w["gaps_ns"], burst[1], burst[2]) for w in witnesses]
+        kind = "machine" if seen and all(seen) else "one_cpu" if any(seen) else "own"
+        kinds[kind].append(burst)
     every_cpu = [
         g
         for g in (witnesses[0]["gaps_ns"] if witnesses else [])
@@ -132,12 +146,14 @@ def attribute(
     return {
         "witness_policies": [w["policy"] for w in witnesses],
         "witness_gaps_per_cpu": [len(w["gaps_ns"]) for w in witnesses],
+        "witness_gaps_ns": [w["gaps_ns"] for w in witnesses],
         "machine_stalls": len(every_cpu),
         "machine_stall_longest_ms": round(max((b - a for a, b in every_cpu), default=0) / 1e6, 1),
         "missed_bursts": len(bursts),
-        "missed_in_machine_stalls": sum(b[0] for b in machine),
-        "missed_own": sum(b[0] for b in own),
-        "own_bursts_first": [[b[0], b[1], b[2]] for b in own[:10]],
+        "missed_in_machine_stalls": sum(b[0] for b in kinds["machine"]),
+        "missed_in_one_cpu_stalls": sum(b[0] for b in kinds["one_cpu"]),
+        "missed_own": sum(b[0] for b in kinds["own"]),
+        "bursts_ns": {k: [list(b) for b in v] for k, v in kinds.items()},
     }
 
 

@@ -43,15 +43,18 @@ def test_short_soak_passes_its_own_checks(tmp_path: Path) -> None:
     assert result["ticks"] >= 0.34 * 60 * 100 * 0.8
     assert "verdict" in proc.stdout
     stalls = result["stalls"]  # every missed slot is either the machine's or the daemon's
-    assert stalls["missed_own"] + stalls["missed_in_machine_stalls"] == result["missed_ticks"]
+    kinds = ("missed_own", "missed_in_machine_stalls", "missed_in_one_cpu_stalls")
+    assert sum(stalls[k] for k in kinds) + stalls["missed_unseen"] == result["missed_ticks"]
+    assert stalls["missed_unseen"] >= 0
     assert len(stalls["witness_policies"]) == len(os.sched_getaffinity(0))
 
 
-def test_a_stopped_witness_records_its_gap_and_one_cpu_alone_is_no_machine_stall(
+def test_a_stopped_witness_records_its_gap_and_bursts_are_sorted_by_who_was_silent(
     tmp_path: Path,
 ) -> None:
     """A witness held (SIGSTOP) for 0.3 s records a gap covering the hold; a missed burst
-    inside it counts as machine-wide only if every CPU's witness was silent then."""
+    inside it is a one-CPU stall, machine-wide only if every CPU's witness was silent
+    then, and the daemon's own where no witness was silent over half of it."""
     witnesses = Witnesses.start(tmp_path)
     time.sleep(1.0)  # the interpreters are up and watching
     proc = witnesses.processes[0][1]
@@ -68,16 +71,20 @@ def test_a_stopped_witness_records_its_gap_and_one_cpu_alone_is_no_machine_stall
     )
     burst = (5, held_from + 50_000_000, held_from + 100_000_000)
     verdict = attribute([burst], docs)
+    assert verdict["missed_own"] == 0  # the held witness covers it
     if len(docs) == 1:
         assert verdict["missed_in_machine_stalls"] == 5
     else:  # the other witnesses ran through the hold (unless the machine stalled too)
-        silent_elsewhere = all(
-            any(a < burst[2] and b > burst[1] for a, b in d["gaps_ns"]) for d in docs[1:]
+        kind = (
+            "missed_in_machine_stalls" if verdict["machine_stalls"] else "missed_in_one_cpu_stalls"
         )
-        assert verdict["missed_own"] == (0 if silent_elsewhere else 5)
+        assert verdict[kind] == 5
     both = [{"gaps_ns": [[0, 100]], "policy": "x"}, {"gaps_ns": [[50, 150]], "policy": "x"}]
-    assert attribute([(3, 60, 90), (2, 120, 140)], both)["missed_in_machine_stalls"] == 3
-    assert attribute([(3, 60, 90), (2, 120, 140)], both)["machine_stalls"] == 1
+    sorted_out = attribute([(3, 60, 90), (2, 120, 140), (4, 200, 220), (1, 140, 260)], both)
+    assert sorted_out["machine_stalls"] == 1
+    assert sorted_out["missed_in_machine_stalls"] == 3  # both silent over all of it
+    assert sorted_out["missed_in_one_cpu_stalls"] == 2  # only the second
+    assert sorted_out["missed_own"] == 4 + 1  # nobody silent; silent over under half of it
 
 
 def test_closed_change_events_are_bounded(monkeypatch: pytest.MonkeyPatch) -> None:
