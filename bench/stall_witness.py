@@ -158,7 +158,11 @@ def attribute(
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m bench.stall_witness", description=__doc__)
+    parser = argparse.ArgumentParser(
+        prog="python -m bench.stall_witness",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     parser.add_argument("--cpu", type=int, required=True)
     parser.add_argument("--out", type=Path, required=True)
     args = parser.parse_args(argv)
