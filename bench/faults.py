@@ -67,6 +67,7 @@ import random
 import shutil
 import signal
 import stat
+import struct
 import subprocess
 import sys
 import tempfile
@@ -382,8 +383,9 @@ def _last_log_time_s(log: Path) -> float:
             for record in StreamReader(fh, validate_crcs=True).records:
                 if isinstance(record, Message) and record.log_time > newest:
                     newest = record.log_time
-        except (McapError, EOFError, ValueError):
-            pass  # a file cut short by the kill: what came before counts
+        except (McapError, EOFError, ValueError, struct.error, OverflowError):
+            pass  # a file cut short by the kill: what came before counts (OverflowError: the
+            # chunk being written, its length still foxglove-sdk's u64-max placeholder)
     return newest * 1e-9
 
 

@@ -231,7 +231,7 @@ def read_run(path: str | Path) -> DaemonRun:
                         text = json.loads(record.data).get("message", "")
                         if text.startswith("start from ground truth"):
                             start_text = text
-        except (McapError, EOFError, ValueError, struct.error) as exc:
+        except (McapError, EOFError, ValueError, struct.error, OverflowError) as exc:
             raise DaemonRunError(f"{path}: unreadable MCAP: {type(exc).__name__}: {exc}") from exc
     if not states:
         raise DaemonRunError(f"{path}: no /estimate/state messages (nothing was fused)")

@@ -244,7 +244,7 @@ def check_files(out_dir: Path, period_ns: int) -> dict[str, Any]:
                             diagnostics[doc.get("name", "?")] += 1
                     elif isinstance(record, Footer):
                         complete = True
-            except (McapError, EOFError, ValueError, struct.error) as exc:
+            except (McapError, EOFError, ValueError, struct.error, OverflowError) as exc:
                 error = f"{type(exc).__name__}: {exc}"
         report["messages"] += count
         if complete:

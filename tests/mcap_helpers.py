@@ -58,7 +58,9 @@ def read_tolerant(path: str | Path) -> ReadBack:
                     out.metadata[record.name] = dict(record.metadata)
                 elif isinstance(record, Footer):
                     out.complete = True
-        except (McapError, EOFError, ValueError, struct.error) as exc:
+        except (McapError, EOFError, ValueError, struct.error, OverflowError) as exc:
+            # OverflowError: a chunk the writer was killed in the middle of (foxglove-sdk
+            # writes its record length, u64 max until the chunk ends, then the real one)
             out.error = f"{type(exc).__name__}: {exc}"
     return out
 

@@ -269,6 +269,10 @@ def crafted(real_log: Path, tmp_path_factory: pytest.TempPathFactory) -> dict[st
     case("closing_magic_wrong", good[:-8] + rng.randbytes(8), "closing magic")
     cut = dict.fromkeys(COMMANDS, None)
     case("cut_short_by_a_crash", good[: int(len(good) * 0.6)], cut)
+    # foxglove-sdk writes a chunk's record length as u64 max until the chunk ends: a kill
+    # while it writes one leaves that placeholder before the chunk's first bytes
+    placeholder = good[: offs[6]] + struct.pack("<BQ", 0x06, (1 << 64) - 1)
+    case("killed_while_a_chunk_was_written", placeholder + good[offs[6] + 9 : offs[6] + 2009], cut)
     case(
         "cut_inside_the_first_chunk",
         good[: offs[0] + 100],
