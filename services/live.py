@@ -244,9 +244,11 @@ class LiveServer:
 
     def stop(self, timeout_s: float = 1.0) -> bool:
         """Stop listening and close the clients. True if the SDK was done within
-        ``timeout_s``: closing waits for each client's outbox, and a client that stopped
-        reading never takes it, so the wait is bounded (the SDK's threads are left to the
-        process exit)."""
+        ``timeout_s``: it drops what is still queued for each client and waits for the
+        Close it sends each, which a client that stopped reading never takes, so the wait
+        is bounded (the SDK's threads are left to the process exit). A caller whose
+        clients should get its last messages gives them time first (``posd replay
+        --live``: ``services.audit.replay.LIVE_LINGER_S``)."""
         self._live = {}
         server, self._server = self._server, None
         done = True

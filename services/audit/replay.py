@@ -599,8 +599,12 @@ class LiveOptions:
     backlog_messages: int = 1024
 
 
-LIVE_DRAIN_S = 5.0
-"""how long a completed ``--live`` replay waits for its clients to take the last messages"""
+LIVE_LINGER_S = 1.0
+"""how long a completed ``--live`` replay keeps serving before it stops, s: foxglove-sdk's
+stop drops what is still queued for each client (its poller sends a Close and ends), so
+the last ticks reach a subscribed client only if the SDK's sending thread ran before the
+stop; on a machine under ``stress-ng --cpu 2`` that took longer than the time from the
+last publish to the stop, and a client lost the last pose"""
 
 
 class _LivePacer:
@@ -914,14 +918,12 @@ def replay_log(
         if writer is not None:
             writer.close()
         if server is not None:
-            # a replay that ran to its end lets the clients take its last messages: the
-            # SDK's close waits for each client's outbox, which its sending threads may
-            # take a while to empty on a loaded machine (at 1 s, a CI run beside two
-            # soaks lost the last pose); a stalled client holds the exit that long
-            if completed:
-                server.stop(LIVE_DRAIN_S)
-            else:
-                server.stop()
+            # a replay that ran to its end lets its subscribed clients take its last
+            # messages before the stop drops them (LIVE_LINGER_S)
+            if completed and server.stats.subscriptions > 0:
+                time.sleep(LIVE_LINGER_S)
+                waited += LIVE_LINGER_S  # not the replay's time either
+            server.stop()
     wall_seconds = time.perf_counter() - opened - waited
     span = 0.0 if first_t is None or last_t is None else (last_t - first_t) / 1e9
     span += recorded.daq.period_ns / 1e9 if ticks else 0.0
