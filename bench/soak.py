@@ -299,9 +299,9 @@ def run(
         cmd += ["run", "--config", str(config)]
         cmd += ["--json", str(summary_path)]
         stderr_path = work / "stderr.txt"
-        witnesses = Witnesses.start(work)
         with stderr_path.open("w") as stderr:
             proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=stderr, text=True)
+            witnesses = Witnesses(work, [])  # (started in the try: stopped whatever happens)
             rss: list[tuple[float, float]] = []
             applied: list[list[float]] = []
             limited = False
@@ -309,6 +309,7 @@ def run(
             deadline: float | None = None
             launched = time.monotonic()
             try:
+                witnesses = Witnesses.start(work)
                 while proc.poll() is None:
                     time.sleep(0.2)
                     notify.drain()

@@ -92,13 +92,17 @@ class Witnesses:
 
     @classmethod
     def start(cls, work_dir: Path) -> Witnesses:
-        processes = []
-        for cpu in sorted(os.sched_getaffinity(0)):
-            out = work_dir / f"witness-cpu{cpu}.json"
-            cmd = [sys.executable, "-m", "bench.stall_witness", "--cpu", str(cpu)]
-            proc = subprocess.Popen([*cmd, "--out", str(out)], stdin=subprocess.DEVNULL)
-            processes.append((cpu, proc, out))
-        return cls(work_dir, processes)
+        witnesses = cls(work_dir, [])
+        try:
+            for cpu in sorted(os.sched_getaffinity(0)):
+                out = work_dir / f"witness-cpu{cpu}.json"
+                cmd = [sys.executable, "-m", "bench.stall_witness", "--cpu", str(cpu)]
+                proc = subprocess.Popen([*cmd, "--out", str(out)], stdin=subprocess.DEVNULL)
+                witnesses.processes.append((cpu, proc, out))
+        except BaseException:
+            witnesses.stop()  # none left running
+            raise
+        return witnesses
 
     def stop(self) -> list[dict[str, Any]]:
         """Stop every witness and return what each recorded (an empty gap list and its
