@@ -67,7 +67,6 @@ import random
 import shutil
 import signal
 import stat
-import struct
 import subprocess
 import sys
 import tempfile
@@ -373,9 +372,10 @@ def _wait_for_log(folder: Path, proc: subprocess.Popen[str], timeout_s: float = 
 
 def _last_log_time_s(log: Path) -> float:
     """The newest message's log time in the file (what survived), s since the epoch."""
-    from mcap.exceptions import McapError
     from mcap.records import Message
     from mcap.stream_reader import StreamReader
+
+    from bench.real_daemon import TORN_FILE_ERRORS
 
     newest = 0
     with log.open("rb") as fh:
@@ -383,9 +383,8 @@ def _last_log_time_s(log: Path) -> float:
             for record in StreamReader(fh, validate_crcs=True).records:
                 if isinstance(record, Message) and record.log_time > newest:
                     newest = record.log_time
-        except (McapError, EOFError, ValueError, struct.error, OverflowError):
-            pass  # a file cut short by the kill: what came before counts (OverflowError: the
-            # chunk being written, its length still foxglove-sdk's u64-max placeholder)
+        except TORN_FILE_ERRORS:
+            pass  # a file cut short by the kill: what came before counts
     return newest * 1e-9
 
 

@@ -53,9 +53,24 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from mcap.exceptions import McapError
+
 from fusion.types import Pose2D, SensorFrame, VehicleGeometry
 
 WHEEL_ROLES = ("left_wheel", "right_wheel")
+
+TORN_FILE_ERRORS: tuple[type[BaseException], ...] = (
+    McapError,
+    EOFError,
+    ValueError,
+    struct.error,
+    OverflowError,
+)
+"""what mcap's stream reader raises at the torn end of a file cut short (``kill -9``, a
+full disk): its own errors and EOF, a short or malformed field, and ``OverflowError``
+for a chunk the writer was killed in the middle of (foxglove-sdk writes a chunk's record
+length as u64 max until the chunk ends). The tolerant read-backs of the benches and the
+tests stop there and keep what came before."""
 
 
 class DaemonRunError(RuntimeError):
@@ -172,7 +187,6 @@ def _theta_from_quaternion(q: Mapping[str, float]) -> float:
 
 def read_run(path: str | Path) -> DaemonRun:
     """Decode the MCAP of a daemon run (see :class:`DaemonRun`)."""
-    from mcap.exceptions import McapError
     from mcap.records import Channel, Footer, Message, Metadata
     from mcap.stream_reader import StreamReader
 
@@ -231,7 +245,7 @@ def read_run(path: str | Path) -> DaemonRun:
                         text = json.loads(record.data).get("message", "")
                         if text.startswith("start from ground truth"):
                             start_text = text
-        except (McapError, EOFError, ValueError, struct.error, OverflowError) as exc:
+        except TORN_FILE_ERRORS as exc:
             raise DaemonRunError(f"{path}: unreadable MCAP: {type(exc).__name__}: {exc}") from exc
     if not states:
         raise DaemonRunError(f"{path}: no /estimate/state messages (nothing was fused)")

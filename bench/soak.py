@@ -61,7 +61,6 @@ import random
 import resource
 import signal
 import socket
-import struct
 import subprocess
 import sys
 import tempfile
@@ -70,7 +69,7 @@ from pathlib import Path
 from typing import Any
 
 from bench.stall_witness import Witnesses, attribute
-from services.config import default_document, to_toml
+from services.config import PosdConfig, default_document, to_toml
 
 WATCHDOG_USEC = 2_000_000
 MEMORY_GROWTH_TARGET_MIB = 1.0
@@ -196,10 +195,11 @@ def set_fsize_limit(pid: int, soft: int) -> None:
 def check_files(out_dir: Path, period_ns: int) -> dict[str, Any]:
     """Read every MCAP file back (see the module docstring); ``missed_bursts``: each tick's
     missed slots as (slots, first missed deadline, the tick's wake), monotonic ns."""
-    from mcap.exceptions import McapError
     from mcap.reader import make_reader
     from mcap.records import Channel, Footer, Message
     from mcap.stream_reader import StreamReader
+
+    from bench.real_daemon import TORN_FILE_ERRORS
 
     files = sorted(out_dir.glob("*.mcap"))
     report: dict[str, Any] = {
@@ -244,7 +244,7 @@ def check_files(out_dir: Path, period_ns: int) -> dict[str, Any]:
                             diagnostics[doc.get("name", "?")] += 1
                     elif isinstance(record, Footer):
                         complete = True
-            except (McapError, EOFError, ValueError, struct.error, OverflowError) as exc:
+            except TORN_FILE_ERRORS as exc:
                 error = f"{type(exc).__name__}: {exc}"
         report["messages"] += count
         if complete:
@@ -349,7 +349,7 @@ def run(
                 witnessed = witnesses.stop()
         err_text = stderr_path.read_text()
         summary = json.loads(summary_path.read_text()) if summary_path.exists() else {}
-        files = check_files(out_dir, round(1e9 / float(doc["daq"]["rate_hz"])))
+        files = check_files(out_dir, PosdConfig.model_validate(doc).daq.period_ns)
     stalls = attribute(files.pop("missed_bursts"), witnessed)
     # the /daq/timing records of ticks lost in a disk-full window carry their missed slots
     stalls["missed_unseen"] = (summary.get("missed") or 0) - sum(

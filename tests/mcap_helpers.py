@@ -3,15 +3,15 @@
 from __future__ import annotations
 
 import json
-import struct
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import jsonschema
-from mcap.exceptions import McapError
 from mcap.records import Channel, Footer, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
+
+from bench.real_daemon import TORN_FILE_ERRORS
 
 
 @dataclass
@@ -58,9 +58,7 @@ def read_tolerant(path: str | Path) -> ReadBack:
                     out.metadata[record.name] = dict(record.metadata)
                 elif isinstance(record, Footer):
                     out.complete = True
-        except (McapError, EOFError, ValueError, struct.error, OverflowError) as exc:
-            # OverflowError: a chunk the writer was killed in the middle of (foxglove-sdk
-            # writes its record length, u64 max until the chunk ends, then the real one)
+        except TORN_FILE_ERRORS as exc:
             out.error = f"{type(exc).__name__}: {exc}"
     return out
 
