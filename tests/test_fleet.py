@@ -15,6 +15,7 @@ import math
 import os
 import random
 import signal
+import socket
 import subprocess
 import sys
 import time
@@ -397,6 +398,29 @@ def test_weighted_trend_recovers_a_slope() -> None:
     assert p == pytest.approx(math.erfc(stat / math.sqrt(2)))  # two-sided normal
 
 
+def test_the_embedded_cluster_leaves_dasks_default_port_alone() -> None:
+    """A second scan on one machine (two CI runs, two operators) must not collide on
+    8787: the embedded scheduler's HTTP server, served even without a dashboard, takes a
+    free loopback port, so no "Port 8787 is already in use" warning (an error here)."""
+    holder = socket.socket()
+    try:
+        holder.bind(("127.0.0.1", 8787))
+        holder.listen()
+    except OSError:
+        pass  # 8787 is taken already: the very case
+    try:
+        cluster = fleet_scan.Cluster(None, workers=1, processes=False)
+        try:
+            port = cluster.cluster.scheduler.http_server.port
+            assert port != 8787
+            assert cluster.cluster.scheduler.http_server.address == "127.0.0.1"
+            assert cluster.workers == 1
+        finally:
+            cluster.close()
+    finally:
+        holder.close()
+
+
 # -- a real cluster: scheduler and worker as their own processes ---------------------------
 
 
@@ -415,7 +439,8 @@ def test_separate_scheduler_and_worker_processes(
     env = posd_env(PYTHONPATH=f"{ROOT / 'tests'}{os.pathsep}{ROOT}")
     started = [
         subprocess.Popen(
-            [dask, "scheduler", "--port", "0", "--no-dashboard", "--scheduler-file", str(info)],
+            [dask, "scheduler", "--port", "0", "--no-dashboard", "--dashboard-address",
+             fleet_scan.EMBEDDED_HTTP, "--scheduler-file", str(info)],
             cwd=ROOT, env=env, **quiet,
         ),
         subprocess.Popen(

@@ -77,6 +77,8 @@ EMBEDDED_CLUSTER_CONFIG: dict[str, Any] = {
     "distributed.worker.profile.enabled": False,
 }
 """the embedded ``LocalCluster``'s Dask settings (a real cluster's are its own)"""
+EMBEDDED_HTTP = "127.0.0.1:0"
+"""where the embedded scheduler's HTTP server listens: any free loopback port"""
 RETRIES = 2
 """Dask re-runs a task that raised this many times"""
 BATCH_ROWS = 32
@@ -586,6 +588,11 @@ class Cluster:
                     threads_per_worker=1,
                     processes=processes,
                     dashboard_address=None,
+                    # with no dashboard the scheduler still serves its HTTP routes
+                    # (health, metrics), on 8787 unless told: a second scan on the same
+                    # machine then warned "Port 8787 is already in use" (fatal under
+                    # warnings-as-errors). Any free port, on the loopback only
+                    scheduler_kwargs={"dashboard": False, "dashboard_address": EMBEDDED_HTTP},
                 )
         except (RuntimeError, OSError, TimeoutError) as exc:
             raise FleetClusterError(
