@@ -421,6 +421,26 @@ def test_the_embedded_cluster_leaves_dasks_default_port_alone() -> None:
         holder.close()
 
 
+def _callback_periods_ms(dask_worker: Any) -> dict[str, float]:
+    return {k: float(v.callback_time) for k, v in dask_worker.periodic_callbacks.items()}
+
+
+def test_the_embedded_workers_run_with_the_quiet_event_loop() -> None:
+    """The embedded cluster's settings reach its worker processes through the nannies:
+    the event loop's health tick, memory monitor and system monitor at 1 s / 1 s / 2 s
+    (each wake-up is a GIL hand-over by the task's thread), no statistical profiler."""
+    cluster = fleet_scan.Cluster(None, workers=1, processes=True)
+    try:
+        (periods,) = cluster.client.run(_callback_periods_ms).values()
+        scheduler = _callback_periods_ms(cluster.cluster.scheduler)
+    finally:
+        cluster.close()
+    assert periods["tick"] == 1000.0 and scheduler["tick"] == 1000.0
+    assert periods["memory_monitor"] == 1000.0
+    assert periods["monitor"] == 2000.0
+    assert "profile" not in periods and "profile-cycle" not in periods
+
+
 # -- a real cluster: scheduler and worker as their own processes ---------------------------
 
 

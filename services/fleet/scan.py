@@ -75,6 +75,17 @@ EMBEDDED_CLUSTER_CONFIG: dict[str, Any] = {
     # of it (a worker's CPU beside its 4.5-5 s replay task's own: 0.40-0.65 s with it,
     # 0.17-0.41 s without)
     "distributed.worker.profile.enabled": False,
+    # the event loop's own wake-ups, each a GIL hand-over by the task's thread (its
+    # voluntary context switches: ~760-850 in a 3.5 s replay task at Dask's defaults,
+    # against 5 in a plain loop): the health tick every 20 ms (a warning when the loop
+    # stalls beyond admin.tick.limit, 3 s, which a 1 s tick still catches), the memory
+    # monitor every 100 ms (spill/pause; the nanny's own limit stays) and the system
+    # monitor every 0.5 s (psutil samples for the dashboard's plots). At 1 s / 1 s / 2 s:
+    # 86-103 switches, and a 1-worker scan's task CPU 3.51 / 3.37 s a log against 3.75 /
+    # 4.11 s at the defaults and 3.42 / 3.31 s in a plain loop between them (8 logs each)
+    "distributed.admin.tick.interval": "1s",
+    "distributed.worker.memory.monitor-interval": "1s",
+    "distributed.admin.system-monitor.interval": "2s",
 }
 """the embedded ``LocalCluster``'s Dask settings (a real cluster's are its own)"""
 EMBEDDED_HTTP = "127.0.0.1:0"
