@@ -425,16 +425,25 @@ def _callback_periods_ms(dask_worker: Any) -> dict[str, float]:
     return {k: float(v.callback_time) for k, v in dask_worker.periodic_callbacks.items()}
 
 
+def _trim_threshold() -> str | None:
+    return os.environ.get("MALLOC_TRIM_THRESHOLD_")
+
+
 def test_the_embedded_workers_run_with_the_quiet_event_loop() -> None:
     """The embedded cluster's settings reach its worker processes through the nannies:
     the event loop's health tick, memory monitor and system monitor at 1 s / 1 s / 2 s
-    (each wake-up is a GIL hand-over by the task's thread), no statistical profiler."""
+    (each wake-up is a GIL hand-over by the task's thread), no statistical profiler, and
+    glibc's heap as the scan's own environment has it (Dask's nanny would set
+    MALLOC_TRIM_THRESHOLD_=65536: a replay task then re-faults the pages it frees)."""
+    ours = _trim_threshold()
     cluster = fleet_scan.Cluster(None, workers=1, processes=True)
     try:
         (periods,) = cluster.client.run(_callback_periods_ms).values()
+        (workers_trim,) = cluster.client.run(_trim_threshold).values()
         scheduler = _callback_periods_ms(cluster.cluster.scheduler)
     finally:
         cluster.close()
+    assert workers_trim == ours
     assert periods["tick"] == 1000.0 and scheduler["tick"] == 1000.0
     assert periods["memory_monitor"] == 1000.0
     assert periods["monitor"] == 2000.0

@@ -86,6 +86,13 @@ EMBEDDED_CLUSTER_CONFIG: dict[str, Any] = {
     "distributed.admin.tick.interval": "1s",
     "distributed.worker.memory.monitor-interval": "1s",
     "distributed.admin.system-monitor.interval": "2s",
+    # Dask's nanny starts its workers with MALLOC_TRIM_THRESHOLD_=65536 (to give freed
+    # memory back between the tasks of a data workload); glibc then trims the heap's top
+    # whenever 64 KiB lie free there, and any MALLOC_* variable also fixes the mmap
+    # threshold, so a replay task re-faults the pages it frees: 39 000 minor page faults a
+    # 3.5 s task against 2 800-3 500 with glibc's defaults, as in a plain loop. None: Dask
+    # sets no such variable; the workers get the scan's own environment
+    "distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None,
 }
 """the embedded ``LocalCluster``'s Dask settings (a real cluster's are its own)"""
 EMBEDDED_HTTP = "127.0.0.1:0"
