@@ -81,7 +81,7 @@ EMBEDDED_CLUSTER_CONFIG: dict[str, Any] = {
     # stalls beyond admin.tick.limit, 3 s, which a 1 s tick still catches), the memory
     # monitor every 100 ms (spill/pause; the nanny's own limit stays) and the system
     # monitor every 0.5 s (psutil samples for the dashboard's plots). At 1 s / 1 s / 2 s:
-    # 86-103 switches, and a 1-worker scan's task CPU 3.51 / 3.37 s a log against 3.75 /
+    # 86-137 switches, and a 1-worker scan's task CPU 3.51 / 3.37 s a log against 3.75 /
     # 4.11 s at the defaults and 3.42 / 3.31 s in a plain loop between them (8 logs each)
     "distributed.admin.tick.interval": "1s",
     "distributed.worker.memory.monitor-interval": "1s",
@@ -90,8 +90,8 @@ EMBEDDED_CLUSTER_CONFIG: dict[str, Any] = {
     # memory back between the tasks of a data workload); glibc then trims the heap's top
     # whenever 64 KiB lie free there, and any MALLOC_* variable also fixes the mmap
     # threshold, so a replay task re-faults the pages it frees: 39 000 minor page faults a
-    # 3.5 s task against 2 800-3 500 with glibc's defaults, as in a plain loop. None: Dask
-    # sets no such variable; the workers get the scan's own environment
+    # 3.5 s task, against 2 700-2 900 with glibc's defaults (2 000-3 500 in a plain loop).
+    # None: Dask sets no such variable; the workers get the scan's own environment
     "distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None,
 }
 """the embedded ``LocalCluster``'s Dask settings (a real cluster's are its own)"""
