@@ -32,17 +32,22 @@ task takes up to 30 % more CPU time in one round than in another on a shared VM 
 host's other guests), so the scaling is also given per unit of task CPU: the tasks' CPU
 over their span (``tasks_in_parallel``, at most the workers), 2 workers against 1.
 
-Then ``paired``: Dask's per-log overhead, each log scanned in this process and, next to
-it in time, as a task on a 1-worker cluster (submit to result), ``--repeats`` times; the
-median of the pairs' ratios, with quartiles (:func:`run_paired`). The whole rounds cannot
-give it: the same loop of 8 logs takes 9-15 % longer in one round than in the next on this
-VM, as large as the 10 % being judged, and the rounds are minutes apart (their figure,
-``rounds_overhead_fraction``, is printed beside it, with the loop's own spread).
+The overhead is read against the loop's own spread (``loop_spread``: the same loop of 8
+logs takes 5-15 % longer in one round than in another on this VM, about the 10 % being
+judged), and beside the scan's gaps (``scan_gaps_per_log_s``: its tasks' span less their
+times in the worker, Dask's scheduling and transfer within one scan: ~2 ms a log). Pairs
+(a log in this process, then the same log as a task) do not measure it: the embedded
+cluster's scheduler runs in this process, and its event loop slows the in-process side
+as a worker's slows the task (with a 1-worker cluster alive here, the in-process
+replay's thread made 250-290 voluntary context switches and took 7-12 % more CPU than
+with none, 1-59 switches; before the fixes in
+:data:`services.fleet.scan.EMBEDDED_CLUSTER_CONFIG`, pairs gave -1.1 % where the whole
+rounds gave 19.5 %).
 
 Printed and written: logs/s, x real time (the logs' seconds / wall seconds), the 2-worker
-scaling, the per-log overhead of Dask (the pairs' median, also as a fraction of the
-median in-process work per log), and the scan's gaps (its tasks' span less their times
-in the worker). The machine's load average is recorded.
+scaling, and the per-log overhead of Dask (``(work_s of dask_1 - loop) / logs``, also as
+a fraction of the loop's work per log), with the loop's spread and the scan's gaps. The
+machine's load average is recorded.
 """
 
 from __future__ import annotations
@@ -161,57 +166,6 @@ def run_dask(
     return figures
 
 
-def run_paired(tasks: list[Any], config: str | None, repeats: int) -> dict[str, Any]:
-    """Dask's per-log overhead, measured in pairs: each log scanned in this process
-    (:func:`services.fleet.scan.scan_log`) and, right before or after (the order
-    alternating), as a Dask task on a 1-worker embedded cluster, wall time from
-    ``submit`` to its result (the task's transfer both ways, the scheduler, the worker's
-    execution). Each pair runs within ~2 x one log's work, so the host's drift cancels
-    where the whole rounds above (a loop of every log, then a scan of every log) differ
-    by up to 30 % between one minute and the next; the figure is the median of the
-    pairs' ratios (and of their differences), with their quartiles. The cluster's start
-    and stop are not per-log work (``cluster_s`` has them); the worker's first task pays
-    its lazy imports, one pair of the median."""
-    import statistics
-
-    from services.fleet.scan import Cluster, scan_log
-
-    cluster = Cluster(None, 1, processes=True)
-    local: list[float] = []
-    dask: list[float] = []
-    try:
-        for round_ in range(repeats):
-            for i, task in enumerate(tasks):
-                pair: dict[str, float] = {}
-                for where in ("local", "dask") if (round_ + i) % 2 == 0 else ("dask", "local"):
-                    started = time.perf_counter()
-                    if where == "local":
-                        row = scan_log(task, config)
-                    else:
-                        future = cluster.client.submit(scan_log, task, config, pure=False)
-                        row = future.result()
-                        future.release()  # type: ignore[no-untyped-call]
-                    pair[where] = time.perf_counter() - started
-                    if row.get("error") or row.get("replay_error"):
-                        raise SystemExit(f"bench.fleet: a log did not scan: {row}")
-                local.append(pair["local"])
-                dask.append(pair["dask"])
-    finally:
-        cluster.close()
-    ratios = sorted(d / w for d, w in zip(dask, local, strict=True))
-    differences = [d - w for d, w in zip(dask, local, strict=True)]
-    quartiles = statistics.quantiles(ratios, n=4) if len(ratios) > 1 else ratios * 3
-    return {
-        "pairs": len(ratios),
-        "local_s": local,
-        "dask_s": dask,
-        "median_local_s": statistics.median(local),
-        "overhead_fraction": statistics.median(ratios) - 1.0,
-        "overhead_fraction_quartiles": [quartiles[0] - 1.0, quartiles[2] - 1.0],
-        "overhead_per_log_s": statistics.median(differences),
-    }
-
-
 def _best(rounds: list[dict[str, Any]]) -> dict[str, Any]:
     return max(rounds, key=lambda f: f.get("logs_per_s_without_cluster", f["logs_per_s"]))
 
@@ -263,7 +217,6 @@ def main(argv: list[str] | None = None) -> int:
                 rounds[f"dask_{workers}"].append(
                     run_dask(workers, logs_dir, table, config, len(tasks), log_seconds)
                 )
-        result["paired"] = run_paired(tasks, config, args.repeats)
         result["log_seconds_total"] = log_seconds
         result["loadavg_after"] = os.getloadavg()
     for name, runs in rounds.items():
@@ -278,18 +231,14 @@ def main(argv: list[str] | None = None) -> int:
     # the same per unit of task CPU: how many tasks' worth of CPU ran at once, which a CPU
     # that is slower in one round than in another (a shared host) does not move
     result["scaling_2_vs_1_per_task_cpu"] = d2["tasks_in_parallel"] / d1["tasks_in_parallel"]
-    paired = result["paired"]
-    per_log = paired["median_local_s"]
+    per_log = loop["wall_s"] / len(tasks)
+    overhead = (d1["work_s"] - loop["wall_s"]) / len(tasks)
     result["work_per_log_s"] = per_log
-    result["dask_overhead_per_log_s"] = paired["overhead_per_log_s"]
-    result["dask_overhead_fraction"] = paired["overhead_fraction"]
-    # the same from the best whole rounds (a loop of every log against a scan of every
-    # log, minutes apart): what the bench reported before the pairs; the host's drift
-    # between rounds is in it (the loop's own rounds differ by loop_spread)
-    rounds_overhead = (d1["work_s"] - loop["wall_s"]) / len(tasks)
+    result["dask_overhead_per_log_s"] = overhead
+    result["dask_overhead_fraction"] = overhead / per_log
+    # how far the loop's own rounds differ (the host's drift from one minute to the next:
+    # 5-15 % on this VM), the scale against which the overhead is read
     loop_walls = [f["wall_s"] for f in rounds["loop"]]
-    result["rounds_overhead_per_log_s"] = rounds_overhead
-    result["rounds_overhead_fraction"] = rounds_overhead / (loop["wall_s"] / len(tasks))
     result["loop_spread"] = max(loop_walls) / min(loop_walls) - 1.0
     # the scan's own gaps: its tasks' span less the sum of their times in the workers
     # (scheduling, transfer, the table), within one scan
@@ -327,19 +276,12 @@ def main(argv: list[str] | None = None) -> int:
             f"scan's {d1['cores']:.2f}: {d2['cores'] / d1['cores']:.2f}x the CPU, whatever Dask "
             "does; the machine's other load held the rest)"
         )
-    low, high = paired["overhead_fraction_quartiles"]
     print(
-        f"  Dask overhead  {paired['overhead_per_log_s'] * 1e3:.0f} ms per log = "
+        f"  Dask overhead  {overhead * 1e3:.0f} ms per log = "
         f"{100 * result['dask_overhead_fraction']:.1f} % of the work per log "
-        f"({per_log:.2f} s; target <= {100 * TARGET_OVERHEAD:.0f} %): median of "
-        f"{paired['pairs']} pairs (a log in this process, the same log as a task), "
-        f"quartiles {100 * low:+.1f} / {100 * high:+.1f} %"
-    )
-    print(
-        f"  (whole rounds, minutes apart: {rounds_overhead * 1e3:.0f} ms per log = "
-        f"{100 * result['rounds_overhead_fraction']:.1f} %, while the loop's own rounds "
-        f"differ by {100 * result['loop_spread']:.1f} %; the scan's gaps between tasks "
-        f"{result['scan_gaps_per_log_s'] * 1e3:.1f} ms per log)"
+        f"({per_log:.2f} s; target <= {100 * TARGET_OVERHEAD:.0f} %); the loop's own rounds "
+        f"differ by {100 * result['loop_spread']:.1f} %, the scan's gaps between tasks "
+        f"{result['scan_gaps_per_log_s'] * 1e3:.1f} ms per log"
     )
     if args.json:
         Path(args.json).write_text(json.dumps(result, indent=2) + "\n")
