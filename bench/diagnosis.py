@@ -639,7 +639,11 @@ def run(
         "duration_s": SCENARIO.duration_s,
         "classes": {},
     }
-    for index, kind in enumerate((*classes, "clean")):
+    every = (*CLASSES, "clean")
+    for kind in (*classes, "clean"):
+        # the draws seeded by the class's place in CLASSES, not in --classes: a run of
+        # some classes draws the events a run of all of them does
+        index = every.index(kind)
         cases = []
         for r in range(runs):
             run_seed = seed + r

@@ -229,3 +229,17 @@ def test_a_gyro_bias_step_the_accelerometer_cannot_attribute_is_named_by_its_sha
     assert first is not None and case["latency_s"] <= 5.0
     assert (first["cause"], first["component"]) == ("gyro_bias_change", "gyro"), first["text"]
     assert "a step, not a ramp" in first["text"]
+
+
+def test_a_run_of_some_classes_draws_the_events_of_a_run_of_all() -> None:
+    """bench.diagnosis --classes: each class's events are drawn from its place among all
+    classes, so a run of one class reproduces that class's cases of the full run."""
+    from bench import diagnosis
+
+    alone = diagnosis.run(1, 3, False, ["bump"])
+    with_another = diagnosis.run(1, 3, False, ["wheel_slip", "bump"])
+    (case,) = alone["classes"]["bump"]["cases"]
+    (same,) = with_another["classes"]["bump"]["cases"]
+    assert case["event"] == same["event"]
+    assert case["first_alarm"] == same["first_alarm"]
+    assert alone["clean"] == with_another["clean"]
