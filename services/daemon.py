@@ -968,6 +968,9 @@ class Daemon:
                 log.error("stopping the emulator: %s", exc)
         self._hal_pool.shutdown(wait=False, cancel_futures=True)
         self._heap_trimmer.stop()
+        # the live view's news of the last second (the tick loop takes it once a second):
+        # a client that lagged or left just before the end is in the file too
+        self._live_reports()
         if self.sink is not None and self._diag_inbox:
             records = []
             off = self._wall.offset_ns

@@ -14,6 +14,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import json
+import logging
 import socket
 import struct
 import subprocess
@@ -24,7 +25,7 @@ from typing import Any
 import pytest
 
 from daq import messages as m
-from services.config import LiveConfig
+from services.config import LiveConfig, load_config
 from tests.daemon_helpers import POSD, ROOT, only_mcap, posd_env, run_posd
 from tests.mcap_helpers import read_tolerant
 
@@ -434,3 +435,38 @@ def test_replay_live_on_a_port_in_use_is_one_line(tmp_path: Path) -> None:
     assert done.returncode == 2
     assert done.stderr.startswith(f"posd replay: error: --live: cannot listen on 127.0.0.1:{port}")
     assert len(done.stderr.splitlines()) == 1
+
+
+def test_the_live_views_news_of_the_last_second_reaches_the_file(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The tick loop takes the live view's news (clients, lagging clients) once a second;
+    what came after its last look, in the run's last second, is written at shutdown too
+    (CI once lost a stalled client's lag report this way: counted in /daq/timing, missing
+    from /diagnostics). The news is made here right after the loop ends."""
+    import io
+
+    from services.daemon import Daemon
+    from services.heap import HeapTrimmer
+    from services.sd_notify import Notifier
+
+    late = "live view: unregistered client 127.0.0.1:9 (after the last tick)"
+    out = tmp_path / "out"
+    cfg = load_config(
+        _config(tmp_path, _free_port()),
+        environ={},
+        cli={"daq.offline": True, "daq.duration_s": 2.0, "mcap.out_dir": str(out)},
+    )
+    daemon = Daemon(cfg, notifier=Notifier(environ={}), out=io.StringIO())
+    stop = HeapTrimmer.stop
+
+    def stop_then_news(self: HeapTrimmer, timeout: float = 1.0) -> None:
+        stop(self, timeout)  # the first step of the shutdown, after the tick loop
+        assert daemon.live is not None
+        daemon.live._reports.append((logging.INFO, late))
+
+    monkeypatch.setattr(HeapTrimmer, "stop", stop_then_news)
+    summary = daemon.run()
+    assert summary.ticks == 200
+    texts = [d["message"] for d in read_tolerant(only_mcap(out)).decoded("/diagnostics")]
+    assert late in texts
