@@ -150,9 +150,10 @@ def run_dask(
     # the tasks' span: from the first task's start to the last one's end (the workers'
     # clock is this machine's), i.e. the scan without its cluster's start and stop
     ends = [t.timestamp() for t in rows.column("scanned_utc").to_pylist()]
-    starts = [e - s for e, s in zip(ends, rows.column("scan_seconds").to_pylist(), strict=True)]
+    task_s = rows.column("scan_seconds").to_pylist()
+    starts = [e - s for e, s in zip(ends, task_s, strict=True)]
     work_s = max(ends) - min(starts)
-    gaps_s = work_s - sum(rows.column("scan_seconds").to_pylist())
+    gaps_s = work_s - sum(task_s)
     figures = _figures(wall, n_logs, log_seconds, cpu)
     figures.update(
         loadavg=load,
