@@ -265,6 +265,8 @@ class Daemon:
         self._start_used: Pose2D | None = None
         """the pose the estimators were started from (written once to /estimate/start)"""
         self.bus_faults = 0
+        self._last_dropped = 0
+        """the MCAP queue's drops already reported to /diagnostics"""
         self._stall_at_read, self._stall_s = _test_stall_from_env()
         self._reads = 0
         self._heap_trimmer = HeapTrimmer()
@@ -813,7 +815,6 @@ class Daemon:
         last_ping = 0
         last_status = 0
         last_bus_check = monotonic_ns()
-        last_dropped = 0
         last_fused_ns = 0
         ready = False
         overruns = 0
@@ -904,17 +905,7 @@ class Daemon:
                     last_ping = now
             if now - last_bus_check >= 1_000_000_000:
                 last_bus_check = now
-                self._check_bus_faults()
-                self._live_reports()
-                dropped = sink.queue_stats.messages_dropped
-                if dropped > last_dropped:
-                    self._report(
-                        m.LOG_ERROR,
-                        f"MCAP queue full: {dropped - last_dropped} messages dropped in the "
-                        f"last second ({dropped} in all); sampling went on",
-                        "posd.mcap",
-                    )
-                    last_dropped = dropped
+                self._once_a_second_reports()
             if notifier.enabled and now - last_status >= 1_000_000_000:
                 last_status = now
                 faults = (pipeline.stats.faults_detected if pipeline else 0) + self.hal_errors
@@ -923,6 +914,28 @@ class Daemon:
                     f"faults {faults}, dropped {sink.queue_stats.messages_dropped}"
                 )
         self.summary.overruns = overruns
+
+    def _once_a_second_reports(self) -> None:
+        """The tick loop's once-a-second news into /diagnostics. The shutdown takes the
+        run's last second of it in two steps: the bus faults need the open backend."""
+        self._check_bus_faults()
+        self._writer_side_reports()
+
+    def _writer_side_reports(self) -> None:
+        """The live view's news and the MCAP queue's drops since the last look."""
+        self._live_reports()
+        sink = self.sink
+        if sink is None:
+            return
+        dropped = sink.queue_stats.messages_dropped
+        if dropped > self._last_dropped:
+            self._report(
+                m.LOG_ERROR,
+                f"MCAP queue full: {dropped - self._last_dropped} messages dropped in the "
+                f"last second ({dropped} in all); sampling went on",
+                "posd.mcap",
+            )
+            self._last_dropped = dropped
 
     def _check_bus_faults(self) -> None:
         """Report the bus-fault counters that grew since the last check (CAN backend)."""
@@ -955,6 +968,8 @@ class Daemon:
         if self._hal_future is not None:
             with contextlib.suppress(BaseException):
                 await asyncio.wait_for(asyncio.shield(self._hal_future), 1.0)
+        # the run's last second of the once-a-second news: the bus faults before the close
+        self._check_bus_faults()
         backend = self._backend
         if backend is not None:
             try:
@@ -968,9 +983,9 @@ class Daemon:
                 log.error("stopping the emulator: %s", exc)
         self._hal_pool.shutdown(wait=False, cancel_futures=True)
         self._heap_trimmer.stop()
-        # the live view's news of the last second (the tick loop takes it once a second):
-        # a client that lagged or left just before the end is in the file too
-        self._live_reports()
+        # and the rest as late as can be, before the inbox is written: a client that
+        # lagged or left, or messages dropped, just before the end are in the file too
+        self._writer_side_reports()
         if self.sink is not None and self._diag_inbox:
             records = []
             off = self._wall.offset_ns

@@ -16,12 +16,15 @@ Measured on this machine (5 s runs, seed 0), asserted with margin:
   channels are named invalid and recovered in /diagnostics;
 - bus-off (an error frame with CAN_ERR_BUSOFF from another node): ``bus_off`` counted and
   named, the backend reconnects (``reconnects``); the frames lost meanwhile (~11) mark
-  their samples ``sequence_gap``/``stale`` and samples are valid again within 1 s.
+  their samples ``sequence_gap``/``stale`` and samples are valid again within 1 s;
+- garbage after the tick loop's last look (a 2 s run): reported at shutdown all the same.
 """
 
 from __future__ import annotations
 
+import asyncio
 import io
+import re
 import threading
 import time
 from pathlib import Path
@@ -43,11 +46,11 @@ SECONDS = 5.0
 
 
 def _run(
-    tmp_path: Path, env: dict[str, str], during=None
+    tmp_path: Path, env: dict[str, str], during=None, seconds: float = SECONDS
 ) -> tuple[RunSummary, ReadBack, list[str]]:
     out = tmp_path / "logs"
     config = load_config(
-        CONFIG, environ=env, cli={"daq.duration_s": SECONDS, "mcap.out_dir": str(out)}
+        CONFIG, environ=env, cli={"daq.duration_s": seconds, "mcap.out_dir": str(out)}
     )
     daemon = Daemon(config, config_source=str(CONFIG), notifier=Notifier({}), out=io.StringIO())
     injector = None
@@ -62,7 +65,7 @@ def _run(
     assert back.complete
     timing = back.decoded("/daq/timing")
     slots = len(timing) + sum(len(t["missed_slots"]) for t in timing)
-    assert slots >= SECONDS * 100 - 5  # every slot of the run accounted for
+    assert slots >= seconds * 100 - 5  # every slot of the run accounted for
     check_finite_estimates(back)
     messages = [d["message"] for d in back.decoded("/diagnostics")]
     return summary, back, messages
@@ -151,3 +154,35 @@ def test_bus_off_and_recovery(tmp_path: Path) -> None:
     assert bad[-1] - bad[0] <= 100
     assert all(r["valid"] for r in raw[bad[-1] + 1 :])
     assert summary.bus_faults >= 2
+
+
+def test_the_bus_faults_of_the_last_second_reach_the_file(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The tick loop reports the bus-fault counters once a second; what grew after its
+    last look, in the run's last second, is reported at shutdown too (before the fix it
+    was missing from /diagnostics and from the summary's bus_faults). The garbage is sent
+    here right after the loop ends, and counted by the backend before the shutdown."""
+    garbage = 7
+    tick_loop = Daemon._tick_loop
+    counted: list[int] = []
+
+    async def loop_then_garbage(self: Daemon) -> None:
+        await tick_loop(self)
+        stats = self._backend.stats  # type: ignore[union-attr]
+        before = stats()["unknown_id"]
+        with can.Bus(interface="virtual", channel="posd-mcu") as bus:
+            for k in range(garbage):
+                bus.send(can.Message(arbitration_id=0x555, data=bytes([k] * 8)))
+        deadline = time.monotonic() + 30  # generous: only a hung backend takes it
+        while stats()["unknown_id"] < before + garbage and time.monotonic() < deadline:
+            await asyncio.sleep(0.01)
+        counted.append(stats()["unknown_id"] - before)
+
+    monkeypatch.setattr(Daemon, "_tick_loop", loop_then_garbage)
+    summary, _, messages = _run(tmp_path, {}, seconds=2.0)
+    assert counted == [garbage]  # the backend saw them all, after the loop's last look
+    reported = sum(int(n) for n in re.findall(r"\+(\d+) unknown_id", _bus_reports(messages)))
+    print(f"garbage after the loop: {_bus_reports(messages)!r}, bus_faults {summary.bus_faults}")
+    assert reported == garbage
+    assert summary.bus_faults >= garbage
