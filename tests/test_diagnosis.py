@@ -243,3 +243,36 @@ def test_a_run_of_some_classes_draws_the_events_of_a_run_of_all() -> None:
     assert case["event"] == same["event"]
     assert case["first_alarm"] == same["first_alarm"]
     assert alone["clean"] == with_another["clean"]
+
+
+def test_the_bias_step_oracle_sees_noise_grow_with_the_window(
+    tmp_path: Any,
+) -> None:
+    """bench.diagnosis_ceiling: on clean runs the wheels-minus-gyro heading residual spreads
+    more over longer windows (slip noise accumulates), yet the step the oracle detects
+    shrinks with the window; at 95 % it is larger than at 50 %; both witnesses together
+    see at least what either does alone."""
+    import json
+
+    from bench import diagnosis_ceiling
+
+    out = tmp_path / "ceiling.json"
+    assert (
+        diagnosis_ceiling.main(
+            ["--json", str(out), "--clean-runs", "12", "--draws", "200", "--runs", "3"]
+        )
+        == 0
+    )
+    report = json.loads(out.read_text())
+    rows = report["windows"]
+    sigmas = [r["sigma_wheels_mrad"] for r in rows]
+    assert sigmas == sorted(sigmas) and sigmas[0] > 0.0
+    for r in rows:
+        assert 0.0 < r["b50_dps"] < r["b95_dps"]
+        assert r["d_per_dps"] >= max(r["d_wheels_per_dps"], r["d_accel_per_dps"]) * 0.99
+    assert rows[-1]["b50_dps"] < rows[0]["b50_dps"]
+    ceiling = report["ceiling"]
+    assert 0.0 <= ceiling["recall"] <= 1.0
+    assert ceiling["bench_draws"]["runs"] == 3
+    draws = ceiling["bench_draws"]
+    assert math.isclose(draws["recall"], draws["expected_detected"] / 3)

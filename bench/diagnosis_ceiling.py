@@ -1,0 +1,391 @@
+"""The most any detector could make of a gyro bias step on the virtual robot (issue 18).
+
+    python -m bench.diagnosis_ceiling --json PATH [--clean-runs N] [--draws M] [--seed S]
+
+:mod:`bench.diagnosis` scores a bias step (+-(0.2-2) deg/s, onset uniform in 16-25 s of
+its drive) as detected when an alarm starts within :data:`bench.diagnosis.GRACE_S` (5 s)
+of the onset. Whether 95 % recall is *possible* there is a question of information, not
+of posd's filter: this bench answers it with an oracle that knows far more than any
+detector can.
+
+**The oracle** knows the onset time, the sign of the step and, from the simulator's
+truth, every calibration a detector would have to learn: the true wheel radii and track,
+the gyro's bias path, the true speed and yaw acceleration (for the accelerometer's lever
+arm), and, fitted per run on the whole run, the gyro's scale-factor error and the tyres'
+load-transfer slip in turns. The accelerometer's bias it takes from the data, as a
+detector must: its mean over the 1, 2, 4 or 8 s before the onset, whichever serves best
+(that bias walks by ~1 mg in 12 s, 10 mrad/s of a_y / v at 1 m/s: given the true bias at
+the onset the oracle would lean on the accelerometer as no detector can). What it cannot
+remove is what no calibration can: the wheels' slip noise (the simulator's
+Ornstein-Uhlenbeck slip, frozen since its calibration to the paper), encoder
+quantisation, the gyro's white noise, the accelerometer's noise, rounding and bias walk.
+It compares the gyro with the two other witnesses of the yaw rate, summed over the
+window [onset, onset + T]:
+
+- wheels: R_w = sum (omega_wheels - omega_gyro) dt, omega_wheels = (d_right - d_left) /
+  track with the true radii;
+- accelerometer (where v > :data:`MIN_SPEED_MPS`): R_a = sum ((a_y - L domega/dt) / v -
+  omega_gyro) dt less its rate before the onset times the window's time in motion.
+
+A step b moves both by -b T (the accelerometer's by b times its time in motion). The
+2x2 covariance C(t0, T) of (R_w, R_a) over ``--clean-runs`` clean runs at the same onset
+t0 (the drive is the same in every run, only the noise differs) gives the oracle's best
+test, the matched filter, with signal-to-noise d = |b| sqrt(s' C^-1 s), s the signature
+per unit step. Its detection probability within T is Phi(d - z), z the one-sided normal
+quantile at alpha = ``rate`` x T / 60 s: the whole false-alarm budget of issue 18
+(0.1/min) spent on windows of length T, the test of one known onset and sign (a detector
+that must search onsets and signs needs a higher threshold). Every choice leans toward the
+oracle, so its recall and latency bound any detector's: where even the oracle misses a
+target, the target is out of reach with these sensors on this drive; where it holds, the
+gap to posd's own figure is the detector's.
+
+**Printed:** the noise of each witness and their combination at T = 0.5-5 s, the step the
+oracle detects with 50 % and 95 % probability at each T, and, over ``--draws`` events
+from the bench's own distribution (and over the events :mod:`bench.diagnosis` draws for
+its ``--runs``), the oracle's recall within the grace window and its median latency
+(the T at which its detection probability reaches one half), against issue 18's targets.
+
+JSON::
+
+    {"clean_runs", "seed", "draws", "alpha_per_min", "grace_s",
+     "windows": [{"T_s", "sigma_wheels_mrad", "d_wheels_per_dps", "d_accel_per_dps",
+                  "d_per_dps", "z", "b50_dps", "b95_dps"}],
+     "ceiling": {"recall", "latency_median_s",
+                 "bench_draws": {"runs", "expected_detected", "recall"}},
+     "targets": [{"name", "measured", "limit", "status"}], "wall_s"}
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.stats import norm
+
+from bench import diagnosis
+
+Array = NDArray[np.float64]
+Mask = NDArray[np.bool_]
+
+MIN_SPEED_MPS = 0.5
+"""below this the accelerometer's a_y / v carries no usable yaw rate; its samples leave R_a"""
+ALARM_RATE_PER_MIN = diagnosis.FALSE_ALARM_TARGET_PER_MIN
+WINDOWS_S = (0.5, 1.0, 2.0, 3.0, 5.0)
+BASELINES_S = (1.0, 2.0, 4.0, 8.0)
+"""how far back the oracle may take the accelerometer's bias from (it takes the best)"""
+ONSET_STEP_S = 0.1
+"""onsets on a 0.1 s grid over the bench's injection window"""
+
+
+@dataclass(frozen=True)
+class Residuals:
+    """One clean run's yaw-rate residuals against the gyro, rad/s per 10 ms sample."""
+
+    t_s: Array
+    wheels: Array  # omega_wheels - omega_gyro (true radii and track), rad/s
+    accel: Array  # (a_y - L domega) / v - omega_gyro, rad/s; 0 where v is low
+    speed: Array  # true speed, m/s
+    moving: Mask  # v > MIN_SPEED_MPS (the samples R_a holds)
+
+
+def _backend_params() -> Any:
+    from hal.virtual.backend import VirtualBackend
+    from services.config import load_config
+
+    cfg = load_config(None, environ={})
+    options = {
+        "scenario": diagnosis.SCENARIO.model_dump(mode="json"),
+        "seed": 0,
+        "params": diagnosis.NO_EVENT_PARAMS,
+    }
+    backend = VirtualBackend(cfg.hal.model_copy(update={"options": options}))
+    return backend.params, backend.scenario
+
+
+def _fit_out(y: Array, regressors: Sequence[Array], mask: Mask) -> Array:
+    """y less its least-squares fit on ``regressors`` over the ``mask`` samples (the
+    oracle's per-run calibration of what is deterministic)."""
+    design = np.column_stack(list(regressors))
+    coef, *_ = np.linalg.lstsq(design[mask], y[mask], rcond=None)
+    out: Array = y - design @ coef
+    return out
+
+
+def clean_residuals(params: Any, scenario: Any, seed: int) -> Residuals:
+    """One clean run of the bench's drive and its residuals (truth-calibrated)."""
+    from hal.virtual.simulator import frames_from_run, simulate
+
+    run = simulate(params, scenario, seed)
+    frames = frames_from_run(run, params)
+    truth = run.truth
+    dt = params.timing.dt_s
+    r_nom = params.encoder.wheel_radius_nominal_m
+    track = params.geometry.track_true_m
+    lever = params.geometry.accel_lever_arm_m
+    # frame j is sample j + 1
+    d_left = np.array([f.d_left_m for f in frames]) * truth.wheel_radius_left_m[1:] / r_nom
+    d_right = np.array([f.d_right_m for f in frames]) * truth.wheel_radius_right_m[1:] / r_nom
+    gyro = np.array([f.yaw_rate_rps for f in frames]) - truth.gyro_bias_rps[1:]
+    a_y = np.array([f.accel_y_mps2 for f in frames])
+    omega = truth.yaw_rate_rps[1:]
+    speed = truth.speed_mps[1:]
+    domega = np.gradient(truth.yaw_rate_rps, dt)[1:]
+    a_lat = speed * omega
+    moving_any = np.abs(speed) > 0.05
+    omega_wheels = (d_right - d_left) / track / dt
+    # the per-run deterministic parts: gyro scale factor (x omega), load-transfer slip
+    # (x v a_y, v a_y |a_y|); the oracle knows them
+    wheels = _fit_out(
+        omega_wheels - gyro,
+        (omega, speed * a_lat, speed * a_lat * np.abs(a_lat)),
+        moving_any,
+    )
+    moving = speed > MIN_SPEED_MPS
+    bias_y = truth.accel_bias_y_mps2[1:]
+    safe_v = np.where(moving, speed, 1.0)
+    # with the true bias path removed for the fit (of the gyro's scale factor)
+    accel_less_bias = np.where(moving, (a_y - lever * domega - bias_y) / safe_v - gyro, 0.0)
+    # the fit's residual with the bias path put back: the oracle knows the gyro's bias
+    # but not the accelerometer's (it takes that from the data before the onset)
+    accel = (_fit_out(accel_less_bias, (omega,), moving) + bias_y / safe_v) * moving
+    t_s = run.t_ns[1:].astype(np.float64) * 1e-9
+    return Residuals(t_s, wheels, accel, speed, moving)
+
+
+def window_sums(
+    res: Residuals, onsets_s: Array, window_s: float, baseline_s: float, dt: float
+) -> tuple[Array, Array, Array]:
+    """(R_w, R_a, time in motion) over [t0, t0 + T] for each onset t0, rad and s.
+
+    R_a is the accelerometer's residual over the window less its mean rate over the
+    ``baseline_s`` before the onset times the window's time in motion: the oracle's
+    estimate of the accelerometer's bias at the onset, from the data (its bias walks by
+    ~1 mg in 12 s: 10 mrad/s of a_y / v at 1 m/s, as much as a 0.6 deg/s step).
+    """
+    cw = np.concatenate(([0.0], np.cumsum(res.wheels) * dt))
+    ca = np.concatenate(([0.0], np.cumsum(res.accel) * dt))
+    cm = np.concatenate(([0.0], np.cumsum(res.moving) * dt))
+    i0 = np.searchsorted(res.t_s, onsets_s)
+    i1 = np.searchsorted(res.t_s, onsets_s + window_s)
+    ib = np.searchsorted(res.t_s, onsets_s - baseline_s)
+    r_w = cw[i1] - cw[i0]
+    moving = cm[i1] - cm[i0]
+    before = np.maximum(cm[i0] - cm[ib], dt)
+    r_a = (ca[i1] - ca[i0]) - (ca[i0] - ca[ib]) / before * moving
+    return r_w, r_a, moving
+
+
+def ensemble(
+    clean_runs: int, seed: int, onsets_s: Array, windows_s: Sequence[float]
+) -> dict[tuple[float, float], tuple[Array, Array]]:
+    """Per window T and baseline: (C, m) with C[t0] the 2x2 covariance of (R_w, R_a)
+    over the clean runs at each onset (zero mean: a clean run has no step) and m[t0] the
+    mean time in motion."""
+    params, scenario = _backend_params()
+    dt = params.timing.dt_s
+    keys = [(w, b) for w in windows_s for b in BASELINES_S]
+    sums: dict[tuple[float, float], list[tuple[Array, Array, Array]]] = {k: [] for k in keys}
+    for r in range(clean_runs):
+        res = clean_residuals(params, scenario, seed + r)
+        for w, b in keys:
+            sums[(w, b)].append(window_sums(res, onsets_s, w, b, dt))
+    out: dict[tuple[float, float], tuple[Array, Array]] = {}
+    for key, parts in sums.items():
+        r_w = np.array([p[0] for p in parts])  # runs x onsets
+        r_a = np.array([p[1] for p in parts])
+        moving = np.mean([p[2] for p in parts], axis=0)
+        cov = np.empty((len(onsets_s), 2, 2))
+        cov[:, 0, 0] = np.mean(r_w * r_w, axis=0)
+        cov[:, 1, 1] = np.mean(r_a * r_a, axis=0)
+        cov[:, 0, 1] = cov[:, 1, 0] = np.mean(r_w * r_a, axis=0)
+        out[key] = (cov, moving)
+    return out
+
+
+def snr_per_unit_step(cov: Array, moving: Array, window_s: float) -> Array:
+    """The matched filter's d per rad/s of step, at each onset: sqrt(s' C^-1 s),
+    s = (T, time in motion); the accelerometer drops out where it saw no motion."""
+    d2 = np.empty(len(moving))
+    for i in range(len(moving)):
+        if moving[i] > 0.0 and cov[i, 1, 1] > 0.0:
+            s = np.array([window_s, moving[i]])
+            d2[i] = float(s @ np.linalg.solve(cov[i], s))
+        else:
+            d2[i] = window_s**2 / cov[i, 0, 0]
+    out: Array = np.sqrt(d2)
+    return out
+
+
+def threshold(window_s: float, rate_per_min: float = ALARM_RATE_PER_MIN) -> float:
+    """One-sided z at alpha = rate x T / 60 s (the whole budget on windows of T)."""
+    return float(norm.isf(rate_per_min * window_s / 60.0))
+
+
+def detection_probability(step_rps: float, d_per_step: float, z: float) -> float:
+    return float(norm.cdf(abs(step_rps) * d_per_step - z))
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(
+        prog="python -m bench.diagnosis_ceiling",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    parser.add_argument("--json", required=True, help="write the report here")
+    parser.add_argument("--clean-runs", type=int, default=100, help="clean runs (100)")
+    parser.add_argument("--draws", type=int, default=4000, help="events drawn (4000)")
+    parser.add_argument("--runs", type=int, default=20, help="bench.diagnosis's --runs (20)")
+    parser.add_argument("--seed", type=int, default=1000, help="first clean seed (1000)")
+    args = parser.parse_args(argv)
+    if args.clean_runs < 10 or args.draws < 1 or args.runs < 1:
+        parser.error("--clean-runs must be >= 10, --draws and --runs >= 1")
+    started = time.perf_counter()
+    grace = diagnosis.GRACE_S["gyro_bias_step"]
+    lo, hi = diagnosis.INJECT_WINDOW_S
+    onsets = np.arange(lo, hi + 1e-9, ONSET_STEP_S)
+    latency_grid = np.round(np.arange(0.1, grace + 1e-9, 0.1), 1)
+    windows = sorted({*WINDOWS_S, *latency_grid.tolist()})
+    stats = ensemble(args.clean_runs, args.seed, onsets, windows)
+    d_unit = {
+        w: np.max([snr_per_unit_step(*stats[(w, b)], w) for b in BASELINES_S], axis=0)
+        for w in windows
+    }
+    z = {w: threshold(w) for w in windows}
+
+    def oracle(step_dps: float, t0: float) -> tuple[float, float | None]:
+        """(detection probability within the grace window, median latency or None)."""
+        i = int(np.clip(round((t0 - lo) / ONSET_STEP_S), 0, len(onsets) - 1))
+        b = math.radians(step_dps)
+        p_grace = detection_probability(b, d_unit[grace][i], z[grace])
+        latency = next(
+            (w for w in latency_grid if detection_probability(b, d_unit[w][i], z[w]) >= 0.5),
+            None,
+        )
+        return p_grace, latency
+
+    per_dps = math.radians(1.0)
+    rows = []
+    for w in WINDOWS_S:
+        # the printed figures: the matched filter's d for a 1 deg/s step (median over the
+        # onsets) from the wheels alone, the accelerometer alone (its best baseline) and both
+        cov_1s = stats[(w, BASELINES_S[0])][0]
+        d_wheels = w / np.sqrt(cov_1s[:, 0, 0])
+        d_accel = np.max(
+            [stats[(w, b)][1] / np.sqrt(stats[(w, b)][0][:, 1, 1]) for b in BASELINES_S], axis=0
+        )
+        d_med = float(np.median(d_unit[w]))
+        rows.append(
+            {
+                "T_s": w,
+                "sigma_wheels_mrad": 1e3 * float(np.sqrt(np.median(cov_1s[:, 0, 0]))),
+                "d_wheels_per_dps": per_dps * float(np.median(d_wheels)),
+                "d_accel_per_dps": per_dps * float(np.median(d_accel)),
+                "d_per_dps": per_dps * d_med,
+                "z": z[w],
+                "b50_dps": math.degrees(z[w] / d_med),
+                "b95_dps": math.degrees((z[w] + norm.isf(0.05)) / d_med),
+            }
+        )
+    rng = np.random.default_rng(args.seed)
+    p_all, latencies = [], []
+    for _ in range(args.draws):
+        event = diagnosis.draw_event("gyro_bias_step", rng)
+        assert event is not None
+        p, lat = oracle(event.size, event.start_s)
+        p_all.append(p)
+        latencies.append(math.inf if lat is None else lat)
+    index = diagnosis.CLASSES.index("gyro_bias_step")
+    bench_p = []
+    for r in range(args.runs):
+        event = diagnosis.draw_event("gyro_bias_step", np.random.default_rng([r, index]))
+        assert event is not None
+        bench_p.append(oracle(event.size, event.start_s)[0])
+    recall = float(np.mean(p_all))
+    latency_median = float(np.median(latencies))
+    report: dict[str, Any] = {
+        "clean_runs": args.clean_runs,
+        "seed": args.seed,
+        "draws": args.draws,
+        "alpha_per_min": ALARM_RATE_PER_MIN,
+        "grace_s": grace,
+        "windows": rows,
+        "ceiling": {
+            "recall": recall,
+            "latency_median_s": latency_median,
+            "bench_draws": {
+                "runs": args.runs,
+                "expected_detected": float(np.sum(bench_p)),
+                "recall": float(np.mean(bench_p)),
+            },
+        },
+    }
+    report["targets"] = [
+        {
+            "name": "oracle recall within the grace window",
+            "measured": recall,
+            "limit": diagnosis.RECALL_TARGET,
+            "status": "held" if recall >= diagnosis.RECALL_TARGET else "missed",
+        },
+        {
+            "name": "oracle median latency s",
+            "measured": latency_median,
+            "limit": diagnosis.LATENCY_TARGET_S["gyro_bias_step"],
+            "status": (
+                "held"
+                if latency_median <= diagnosis.LATENCY_TARGET_S["gyro_bias_step"]
+                else "missed"
+            ),
+        },
+    ]
+    report["wall_s"] = time.perf_counter() - started
+    print_report(report)
+    Path(args.json).write_text(json.dumps(report, indent=1) + "\n")
+    print(f"wrote {args.json} ({report['wall_s']:.0f} s)")
+    return 0
+
+
+def print_report(report: dict[str, Any], out: Any = sys.stdout) -> None:
+    print(
+        f"gyro bias step, oracle on {report['clean_runs']} clean runs of "
+        f"{diagnosis.SCENARIO.name} (alarm budget {report['alpha_per_min']}/min, "
+        f"grace {report['grace_s']} s)",
+        file=out,
+    )
+    print(
+        f"{'T s':>5s} {'wheels mrad':>11s} {'d/(deg/s): wheels':>17s} {'accel':>6s} "
+        f"{'both':>6s} {'z':>5s} {'b 50% deg/s':>11s} {'b 95% deg/s':>11s}",
+        file=out,
+    )
+    for r in report["windows"]:
+        print(
+            f"{r['T_s']:5.1f} {r['sigma_wheels_mrad']:11.2f} {r['d_wheels_per_dps']:17.2f} "
+            f"{r['d_accel_per_dps']:6.2f} {r['d_per_dps']:6.2f} {r['z']:5.2f} "
+            f"{r['b50_dps']:11.3f} {r['b95_dps']:11.3f}",
+            file=out,
+        )
+    c = report["ceiling"]
+    b = c["bench_draws"]
+    print(
+        f"oracle recall {c['recall']:.3f} over {report['draws']} draws "
+        f"({b['expected_detected']:.1f} of bench.diagnosis's {b['runs']} draws), "
+        f"median latency {c['latency_median_s']:.1f} s",
+        file=out,
+    )
+    for t in report["targets"]:
+        print(
+            f"  [{t['status'].upper():6s}] {t['name']}: {t['measured']:.3f} (limit {t['limit']})",
+            file=out,
+        )
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
