@@ -511,6 +511,9 @@ class AlarmEvidence(NamedTuple):
     previous_along_m: float = math.nan  # the previous period's along_m, if it had every tick
     previous_along_ticks: int = 0
     recent_innovations: tuple[float, ...] = ()  # Eq. 11's last SHAPE_UPDATES in motion, rad
+    recent_votes: tuple[tuple[int, float, float], ...] = ()  # the same periods' vote sums,
+    # with the accelerometer's learnt lateral bias taken out (see _baseline_vote)
+    vote_inv_speed: float = 0.0  # sum of 1 / v over the vote's ticks, s/m
 
     def next_period(self, excursion: bool) -> AlarmEvidence:
         """The run counters only (a new update period), and the excursion's sums while
@@ -528,6 +531,7 @@ class AlarmEvidence(NamedTuple):
             excursion_gyro_rps=self.excursion_gyro_rps if excursion else 0.0,
             excursion_wheels_rps=self.excursion_wheels_rps if excursion else 0.0,
             recent_innovations=self.recent_innovations,
+            recent_votes=self.recent_votes,
         )
 
 
@@ -1328,7 +1332,22 @@ def step(
                     if learn
                     else ()
                 )
-                evidence = evidence._replace(recent_innovations=recent)
+                # (gyro - a_y / v) and (wheels - a_y / v) with a_y less its learnt bias:
+                # a bias over v changes with the speed, the level before a change must not
+                unbias = cal.accel_bias_y_mps2 * evidence.vote_inv_speed
+                votes = (
+                    (
+                        *evidence.recent_votes,
+                        (
+                            evidence.vote_ticks,
+                            evidence.vote_gyro_rps + unbias,
+                            evidence.vote_wheels_rps + unbias,
+                        ),
+                    )[-SHAPE_UPDATES:]
+                    if learn
+                    else ()
+                )
+                evidence = evidence._replace(recent_innovations=recent, recent_votes=votes)
                 open_events, heading_alarm, alarm_clear = _heading_alarm(
                     consts,
                     st,
@@ -1632,6 +1651,7 @@ def _alarm_evidence(
         if change > step:  # (NaN before the first valid value: never)
             step, step_sign = change, math.copysign(1.0, signed)
     vote_ticks, vote_gyro, vote_wheels = ev.vote_ticks, ev.vote_gyro_rps, ev.vote_wheels_rps
+    vote_inv_speed = ev.vote_inv_speed
     excursion = (ev.excursion_ticks, ev.excursion_gyro_rps, ev.excursion_wheels_rps)
     speed_lp = watch.speed_lp_mps
     if (
@@ -1651,6 +1671,7 @@ def _alarm_evidence(
         vote_gyro += g
         vote_wheels += wh
         excursion = (excursion[0] + 1, excursion[1] + g, excursion[2] + wh)
+        vote_inv_speed += 1.0 / speed_lp
     return AlarmEvidence(
         travel_left,
         travel_right,
@@ -1671,6 +1692,8 @@ def _alarm_evidence(
         ev.previous_along_m,
         ev.previous_along_ticks,
         ev.recent_innovations,
+        ev.recent_votes,
+        vote_inv_speed,
     )
 
 
@@ -1718,6 +1741,66 @@ def _period_vote(
         return "gyro", moved_gyro, words
     if abs(moved_wheels) > bound and abs(moved_wheels) > 2.0 * abs(moved_gyro):
         return "wheels", moved_wheels, words
+    return None, 0.0, words
+
+
+_BASELINE_VOTE_UPDATES = 20
+"""updates (2 s) before a sustained change began from which :func:`_baseline_vote` takes
+each sensor's level against the accelerometer"""
+_BASELINE_VOTE_STRONG = 6.0
+"""2 ln of the likelihood ratio of "the gyro moved" against "the wheels moved" beyond which
+the vote names one: "strong" on Kass & Raftery's scale, as :data:`_SHAPE_STRONG_BIC`"""
+
+
+def _baseline_vote(
+    evidence: AlarmEvidence, run_updates: int, nu: float
+) -> tuple[str | None, float, str]:
+    """Which of the gyro and the wheels moved when a sustained change began, against the
+    lateral accelerometer's a_y / v: ("gyro" | "wheels" | None, how far it moved in
+    rad/s, the evidence in words).
+
+    Three witnesses of the yaw rate: a gyro fault moves (gyro - a_y / v) and leaves
+    (wheels - a_y / v) where it was; a wheel fault the other way round (parity). Each
+    difference's level is taken from the ``_BASELINE_VOTE_UPDATES`` updates before the
+    change began (Page's estimate: the firing CUSUM's last zero, ``run_updates`` ago), not
+    from a long average: the accelerometer's bias walks (~1 mg in 12 s on the paper's
+    robot, 0.6 deg/s of a_y / v at 1 m/s), and bench.diagnosis_ceiling measured what the
+    baseline's length costs: a 1 deg/s step seen in 1 s with d = 4.2 from the 1-2 s before
+    it, 2.7 from 4 s, 0.7 from 8 s. The moves are scored by the spread of the baseline's
+    own period means (z), the two hypotheses, each with its one move fitted, by their
+    likelihood ratio, 2 ln LR = z_gyro^2 - z_wheels^2, and a sensor is named only beyond
+    ``_BASELINE_VOTE_STRONG`` and when its move explains Eq. 11's innovation nu =
+    theta_e - theta_g (a gyro that turns faster lowers it, wheels that do raise it).
+    None when the windows hold too few steady ticks."""
+    votes = evidence.recent_votes
+    run = max(1, run_updates)
+    after, before = votes[-run:], votes[-run - _BASELINE_VOTE_UPDATES : -run]
+    n_after = sum(v[0] for v in after)
+    periods = [v for v in before if v[0] > 0]
+    n_before = sum(v[0] for v in periods)
+    if len(periods) < _BASELINE_VOTE_UPDATES // 2 or n_after < 5:
+        return None, 0.0, ""
+    ticks_per_period = n_before / len(periods)
+    moved, z = [], []
+    for i in (1, 2):
+        level = sum(v[i] for v in periods) / n_before
+        period_means = np.array([v[i] / v[0] for v in periods])
+        sigma_tick = float(np.std(period_means, ddof=1)) * math.sqrt(ticks_per_period)
+        move = sum(v[i] for v in after) / n_after - level
+        se = sigma_tick * math.sqrt(1.0 / n_after + 1.0 / n_before)
+        moved.append(move)
+        z.append(move / se if se > 0.0 else 0.0)
+    llr = z[0] ** 2 - z[1] ** 2
+    words = (
+        f"against the lateral accelerometer's a_y/v, from the {len(periods)} updates before "
+        f"the change to its {n_after} steady ticks, the gyro moved "
+        f"{math.degrees(moved[0]):+.2f} deg/s (z {z[0]:+.1f}), the wheels "
+        f"{math.degrees(moved[1]):+.2f} deg/s (z {z[1]:+.1f}): 2 ln LR gyro:wheels {llr:+.1f}"
+    )
+    if llr > _BASELINE_VOTE_STRONG and moved[0] * nu < 0.0:
+        return "gyro", moved[0], words
+    if -llr > _BASELINE_VOTE_STRONG and moved[1] * nu > 0.0:
+        return "wheels", moved[1], words
     return None, 0.0, words
 
 
@@ -1801,9 +1884,12 @@ def _heading_alarm(
 
     Which component, in this order: a wheel that read no motion on its last ticks while the
     other moved (``encoder_stopped``); a gyro that did what it never does in normal
-    operation (:func:`_gyro_misbehaved`); for a sustained change (the CUSUM's alarm, not
-    the NIS's) whose innovations from ``SHAPE_BEFORE_UPDATES`` updates before the change
-    began (Page's estimate: the firing CUSUM's last zero) *stepped* and stayed, with strong
+    operation (:func:`_gyro_misbehaved`); for a sustained change, the sensor that moved
+    alone against the lateral accelerometer since the change began, with strong evidence
+    (:func:`_baseline_vote`: the wheels, or the gyro); for a sustained change (the
+    CUSUM's alarm, not the NIS's) on which that vote abstains and whose innovations from
+    ``SHAPE_BEFORE_UPDATES`` updates before the change began (Page's estimate: the firing
+    CUSUM's last zero) *stepped* and stayed, with strong
     evidence (:func:`fusion.change_detection.step_or_ramp`, BIC > ``_SHAPE_STRONG_BIC``),
     the gyro; the sensor that this period's vote against the lateral accelerometer names
     (:func:`_period_vote`), then, for a sustained change, the monitor's 1 s vote
@@ -1906,8 +1992,14 @@ def _heading_alarm(
     travel = {"left_wheel": evidence.travel_left_m, "right_wheel": evidence.travel_right_m}
     resolution = params.wheel_resolution_m
     extra_m = abs(nu) * track
+    parity: str | None = None  # the baseline vote's verdict (sustained changes only)
     if verdict.sustained:
-        vote, moved, vote_words = _period_vote(evidence, watch, consts.period_ticks, excursion=True)
+        vote, moved, vote_words = _baseline_vote(evidence, verdict.cusum_run, nu)
+        parity = vote
+        if vote is None:
+            vote, moved, vote_words = _period_vote(
+                evidence, watch, consts.period_ticks, excursion=True
+            )
         if vote is None and watch is not None:
             vote, moved, vote_words = plausibility.heading_drift_culprit(watch)
     else:
@@ -1936,9 +2028,13 @@ def _heading_alarm(
         size, unit = misbehaved
         what = f"the gyro: {unit}"
         unit = "deg/s"
-    elif shape is not None and shape.bic > _SHAPE_STRONG_BIC:
-        # a strong step names the gyro before the lateral accelerometer's vote does (the
-        # weaker witness at the robot's speeds, see the docstring)
+    elif parity == "gyro":
+        cause, component = "gyro_bias_change", "gyro"
+        size, unit = math.degrees(moved), "deg/s"
+        what = f"the gyro: its rate moved {size:+.2f} deg/s ({vote_words})"
+    elif parity is None and shape is not None and shape.bic > _SHAPE_STRONG_BIC:
+        # a strong step names the gyro before the lateral accelerometer's 20 s vote does
+        # (the weaker witness at the robot's speeds, see the docstring)
         cause, component = "gyro_bias_change", "gyro"
         jump = float(np.mean(recent[shape.at :]) - np.mean(recent[: shape.at]))
         size, unit = math.degrees(-jump / period_s), "deg/s"

@@ -216,19 +216,58 @@ def test_the_shape_of_a_sustained_change_tells_a_step_from_a_ramp() -> None:
     assert step_or_ramp((step * 2.0).tolist(), rho=0.8)[0] == "step"
 
 
-@pytest.mark.parametrize("run", [5, 8])
+@pytest.mark.parametrize("run", [5])
 def test_a_gyro_bias_step_the_accelerometer_cannot_attribute_is_named_by_its_shape(
     run: int,
 ) -> None:
-    # bench.diagnosis's own draws for these gyro_bias_step runs (-1.4 and +1.4 deg/s in
-    # the right turn): the lateral accelerometer's vote abstains or points at the
-    # wheels, and these runs blamed a wheel before; Eq. 11's innovation stepped and
-    # stayed (a tyre losing radius makes a ramp). Detected within the bench's 5 s grace.
+    # bench.diagnosis's own draw for this gyro_bias_step run (-1.4 deg/s in the right
+    # turn): the lateral accelerometer's votes abstain or point at the wheels, and the
+    # run blamed a wheel before; Eq. 11's innovation stepped and stayed (a tyre losing
+    # radius makes a ramp). Detected within the bench's 5 s grace.
     case = _bench_draw("gyro_bias_step", run)
     first = case["first_alarm"]
     assert first is not None and case["latency_s"] <= 5.0
     assert (first["cause"], first["component"]) == ("gyro_bias_change", "gyro"), first["text"]
     assert "a step, not a ramp" in first["text"]
+
+
+def test_a_bias_step_after_a_turn_is_named_by_the_gyro_moving_against_the_accelerometer() -> None:
+    # bench.diagnosis's draw 8 (+1.4 deg/s, 19.4 s, in the right turn): against a_y / v
+    # the gyro moved and the wheels did not, from the 2 s before the change (it used to
+    # be named by the step's shape alone)
+    case = _bench_draw("gyro_bias_step", 8)
+    first = case["first_alarm"]
+    assert first is not None and case["latency_s"] <= 5.0
+    assert (first["cause"], first["component"]) == ("gyro_bias_change", "gyro"), first["text"]
+    assert "2 ln LR gyro:wheels +" in first["text"]
+
+
+def _votes(gyro_rps: float, wheels_rps: float, *, updates: int = 30, run: int = 10) -> Any:
+    """Evidence whose last ``run`` of ``updates`` periods (10 steady ticks each) moved the
+    gyro's and the wheels' rate against a_y / v by the given amounts, on a noise of
+    0.01 rad/s per tick."""
+    rng = np.random.default_rng(7)
+    votes = []
+    for k in range(updates):
+        after = k >= updates - run
+        g = rng.normal(0.0, 0.01, 10) + (gyro_rps if after else 0.0)
+        w = rng.normal(0.0, 0.01, 10) + (wheels_rps if after else 0.0)
+        votes.append((10, float(g.sum()), float(w.sum())))
+    return AlarmEvidence(recent_votes=tuple(votes))
+
+
+def test_the_baseline_vote_names_the_sensor_that_moved_alone() -> None:
+    from fusion.error_model import _baseline_vote
+
+    # nu = theta_e - theta_g: a gyro turning faster lowers it, wheels turning faster raise it
+    assert _baseline_vote(_votes(0.02, 0.0), 10, nu=-1e-3)[0] == "gyro"
+    assert _baseline_vote(_votes(0.0, 0.02), 10, nu=+1e-3)[0] == "wheels"
+    # a move that does not explain the innovation's sign names nothing
+    assert _baseline_vote(_votes(0.02, 0.0), 10, nu=+1e-3)[0] is None
+    # both moved alike: the accelerometer's own level changed (a turn's rounding), no one
+    assert _baseline_vote(_votes(0.02, 0.02), 10, nu=-1e-3)[0] is None
+    # too few periods before the change to take a level from
+    assert _baseline_vote(_votes(0.02, 0.0, updates=15), 10, nu=-1e-3) == (None, 0.0, "")
 
 
 def test_a_run_of_some_classes_draws_the_events_of_a_run_of_all() -> None:
