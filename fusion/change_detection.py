@@ -49,6 +49,11 @@ innovations:
   white (the robot's, ~15x over-modelled, have a lag-1 correlation rho of ~0.5), and a
   CUSUM on correlated residuals drifts: each residual is divided by the square root of
   its long-run variance factor (1 + rho) / (1 - rho) (AR(1)), rho learnt online.
+- Normal need not be zero-mean: a car in a steady turn offsets Eq. 11's innovation in
+  proportion to v a_y T (load transfer, slip angles). The caller passes that regressor;
+  the offset factor is learnt by weighted least squares on the normal updates and taken
+  off before every test once armed and significant (:func:`alarm_step`,
+  :func:`offset_gain`).
 - Until the statistics have learnt from ``alarm_arm_updates`` updates in motion (the
   time to learn the tail's first exceedances) the transient test assumes the heaviest
   tail posd has met on a real vehicle, ``WARM_UP_TAIL_INDEX`` (Hill estimates of whole
@@ -262,6 +267,8 @@ class AlarmStatistics(NamedTuple):
     along_change_variance: float = math.nan  # the caller's: spread of its period-to-period change
     positive_run: int = 0  # updates in motion since g+ was last zero (Page's change time)
     negative_run: int = 0  # ... and g-
+    offset_xx: float = 0.0  # EW means of x^2 / S and x nu / S: the innovations' normal
+    offset_xy: float = 0.0  # offset c x for the caller's regressor x (see alarm_step)
 
 
 class AlarmVerdict(NamedTuple):
@@ -290,6 +297,23 @@ def alarm_threshold(stats: AlarmStatistics, alpha: float) -> float:
     return max(tail, stats.scale * chi2_level(alpha))
 
 
+OFFSET_SIGNIFICANCE = 3.0
+"""the learnt offset factor c is applied once it is this many standard errors from 0"""
+
+
+def offset_gain(stats: AlarmStatistics, memory_updates: int) -> float:
+    """The learnt offset factor c of :func:`alarm_step`'s regressor, or 0 while it is not
+    significant: its standard error is sqrt(m / (n x2)), n the statistics' effective
+    number of updates and x2 the mean of x^2 / S (a weighted least-squares fit on few or
+    weak turns, e.g. the dither of the wheels' turn rate as a robot starts, is noise)."""
+    if stats.offset_xx <= 0.0:
+        return 0.0
+    gain = stats.offset_xy / stats.offset_xx
+    n = min(float(memory_updates), _PRIOR_UPDATES + stats.updates)
+    se = math.sqrt(stats.scale / (n * stats.offset_xx))
+    return gain if abs(gain) > OFFSET_SIGNIFICANCE * se else 0.0
+
+
 def alarm_step(
     stats: AlarmStatistics,
     nis: float,
@@ -300,14 +324,32 @@ def alarm_step(
     learn: bool,
     arm_updates: int,
     memory_updates: int,
+    regressor: float = 0.0,
 ) -> tuple[AlarmStatistics, AlarmVerdict]:
     """One update through the alarm tests of a source; ``learn``: the update is in
     motion with valid sensors (the statistics learn from it, and the tests may fire).
 
     alpha: the per-update false-alarm probability of each test. memory_updates: the
     statistics' memory (a plain mean until then). arm_updates: updates learnt from before
-    the tests may fire."""
+    the tests may fire.
+
+    regressor: x, what the innovation's *normal* mean is proportional to (a scalar
+    source; 0: none). Normal is not always zero-mean: in a steady turn a car's inner
+    wheel slips more than its outer one (load transfer; tyre slip angles), so Eq. 11's
+    innovation sits at an offset proportional to v a_y T for as long as the turn lasts
+    (the virtual robot, 1 m/s in a -8 deg turn: +0.7 mrad against a spread of 0.5 mrad
+    around it). Learnt as a spread, that offset inflated the scale and hid a bias step
+    in a turn for 5 s (bench.diagnosis). So the tests see nu - c x, with c the weighted
+    least-squares fit of nu on x over the normal updates (weights 1 / S, the same memory
+    and the same pause while a CUSUM climbs as the scale), applied once it is significant
+    (:func:`offset_gain`)."""
     threshold = alarm_threshold(stats, alpha)
+    # the offset once the tests are armed (a fit from the first turns of a drive is the
+    # warm-up's, as the scale is)
+    gain = offset_gain(stats, memory_updates) if stats.updates >= arm_updates else 0.0
+    if gain != 0.0:
+        innovation -= gain * regressor
+        nis = innovation * innovation / innovation_variance
     residual = innovation / math.sqrt(stats.scale * innovation_variance)
     if not learn:
         return stats, AlarmVerdict(
@@ -361,9 +403,14 @@ def alarm_step(
         uncensored += w_tail * ((0.0 if nis > threshold else 1.0) - uncensored)
         uncensored = max(uncensored, 1.0 / (_PRIOR_EXCEEDANCES + exceedances))
     power, lag1 = stats.residual_power, stats.residual_lag1
+    offset_xx, offset_xy = stats.offset_xx, stats.offset_xy
     if not transient:  # (an alarm's residual is no sample of the normal correlation)
         power += w_rho * (clipped * clipped - power)
         lag1 += w_rho * (clipped * stats.last_residual - lag1)
+        if regressor != 0.0 or offset_xx > 0.0:
+            raw = innovation + gain * regressor  # (the innovation before the offset)
+            offset_xx += w * (regressor * regressor / innovation_variance - offset_xx)
+            offset_xy += w * (regressor * raw / innovation_variance - offset_xy)
     new = AlarmStatistics(
         n,
         exceedances,
@@ -383,6 +430,8 @@ def alarm_step(
         stats.along_change_variance,
         positive_run,
         negative_run,
+        offset_xx,
+        offset_xy,
     )
     return new, AlarmVerdict(transient, sustained, threshold, residual, *shown, run)
 

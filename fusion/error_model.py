@@ -1931,6 +1931,11 @@ def _heading_alarm(
     period_s = consts.period_ticks * consts.dt
     alpha = params.alarm_rate_per_min * period_s / 60.0
     nu = st.innovation[0]
+    # what a turn's load transfer offsets the innovation by is proportional to v a_y T
+    # (the wheels' low-passed speed and turn rate; alarm_step learns the factor)
+    turn = 0.0
+    if watch is not None and math.isfinite(watch.speed_lp_mps):
+        turn = watch.speed_lp_mps**2 * watch.turn_rate_lp_rps * period_s
     stats, verdict = alarm_step(
         stats,
         st.nis,
@@ -1940,6 +1945,7 @@ def _heading_alarm(
         learn=learn,
         arm_updates=params.alarm_arm_updates,
         memory_updates=params.alarm_memory_updates,
+        regressor=turn,
     )
     t_ns = st.t_ns
     left_still = evidence.left_still_ticks > 0

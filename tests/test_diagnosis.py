@@ -87,6 +87,75 @@ def test_a_step_is_caught_at_once_after_a_clean_start() -> None:
     assert fired == [300]
 
 
+def _turning_drive(rng: np.random.Generator, offset: float) -> tuple[np.ndarray, np.ndarray]:
+    """(innovations, regressor x): 20 s straights and 10 s turns at 10 Hz, x = 0.05 in the
+    turns (v^2 omega T at 1 m/s, 0.5 rad/s), innovations offset * x there, noise 0.25."""
+    x = np.tile(np.r_[np.zeros(200), np.full(100, 0.05)], 40)
+    return rng.standard_normal(x.size) * 0.25 + offset * x, x
+
+
+def _run_with(nu: np.ndarray, x: np.ndarray, alpha: float, *, regressor: bool) -> list[int]:
+    stats = AlarmStatistics()
+    fired = []
+    for i, (v, r) in enumerate(zip(nu.tolist(), x.tolist(), strict=True)):
+        stats, verdict = alarm_step(
+            stats,
+            v * v,
+            v,
+            1.0,
+            alpha,
+            learn=True,
+            arm_updates=400,  # after the first turn (bench.diagnosis learns from one)
+            memory_updates=3000,
+            regressor=r if regressor else 0.0,
+        )
+        if verdict.transient or verdict.sustained:
+            fired.append(i)
+    return fired
+
+
+def test_a_turns_normal_offset_is_learnt_and_a_step_in_a_turn_is_caught_sooner() -> None:
+    # a turn offsets the innovation by 0.6 (2.4 sigma of its noise) for as long as it lasts
+    alpha = 0.02 * 0.1 / 60.0
+    nu, x = _turning_drive(np.random.default_rng(5), offset=12.0)
+    # no alarm on the normal drive (12 000 updates, 20 min) with the model; without it
+    # the CUSUM takes every turn's offset for a change (and its scale learns it as noise)
+    assert _run_with(nu, x, alpha, regressor=True) == []
+    assert len(_run_with(nu, x, alpha, regressor=False)) > 10
+    # a step of -0.6 (against the offset) 2 s into the 20th turn
+    onset = 19 * 300 + 200 + 20
+    stepped = nu.copy()
+    stepped[onset:] -= 0.6
+    with_model = [i for i in _run_with(stepped, x, alpha, regressor=True) if i >= onset]
+    without = [i for i in _run_with(stepped, x, alpha, regressor=False) if i >= onset]
+    assert with_model and with_model[0] - onset <= 20  # within 2 s (measured: 0.5 s)
+    assert not without or without[0] - onset > 2 * (with_model[0] - onset)  # (9.4 s)
+
+
+def test_an_offset_learnt_from_noise_is_not_applied() -> None:
+    from fusion.change_detection import offset_gain
+
+    # a regressor that is noise (the dither of a robot's turn rate as it starts): the fit
+    # is not significant, so nothing is taken off the innovations
+    rng = np.random.default_rng(2)
+    stats = AlarmStatistics()
+    for _ in range(300):
+        v, r = float(rng.standard_normal()), float(rng.normal(0.0, 0.001))
+        stats, _verdict = alarm_step(
+            stats,
+            v * v,
+            v,
+            1.0,
+            1e-4,
+            learn=True,
+            arm_updates=10,
+            memory_updates=3000,
+            regressor=r,
+        )
+    assert stats.offset_xx > 0.0
+    assert offset_gain(stats, 3000) == 0.0
+
+
 @pytest.fixture(scope="module")
 def simulate():
     from bench import diagnosis
