@@ -1747,6 +1747,7 @@ def _period_vote(
 _BASELINE_VOTE_UPDATES = 20
 """updates (2 s) before a sustained change began from which :func:`_baseline_vote` takes
 each sensor's level against the accelerometer"""
+_MAD_TO_SIGMA = 1.4826  # the normal distribution's sigma per median absolute deviation
 _BASELINE_VOTE_STRONG = 6.0
 """2 ln of the likelihood ratio of "the gyro moved" against "the wheels moved" beyond which
 the vote names one: "strong" on Kass & Raftery's scale, as :data:`_SHAPE_STRONG_BIC`"""
@@ -1767,11 +1768,14 @@ def _baseline_vote(
     robot, 0.6 deg/s of a_y / v at 1 m/s), and bench.diagnosis_ceiling measured what the
     baseline's length costs: a 1 deg/s step seen in 1 s with d = 4.2 from the 1-2 s before
     it, 2.7 from 4 s, 0.7 from 8 s. The moves are scored by the spread of the baseline's
-    own period means (z), the two hypotheses, each with its one move fitted, by their
-    likelihood ratio, 2 ln LR = z_gyro^2 - z_wheels^2, and a sensor is named only beyond
-    ``_BASELINE_VOTE_STRONG`` and when its move explains Eq. 11's innovation nu =
-    theta_e - theta_g (a gyro that turns faster lowers it, wheels that do raise it).
-    None when the windows hold too few steady ticks."""
+    own period means (z; median and MAD, robust to a period of a turn's end that passed as
+    steady), and three hypotheses, each with its one move fitted: the gyro moved
+    (-2 ln L = z_wheels^2), the wheels moved (z_gyro^2), the accelerometer's own level
+    moved (both alike: their weighted spread about a common move). A sensor is named only
+    when its hypothesis beats both others by 2 ln LR > ``_BASELINE_VOTE_STRONG`` and its
+    move explains Eq. 11's innovation nu = theta_e - theta_g (a gyro that turns faster
+    lowers it, wheels that do raise it). None when the windows hold too few steady
+    ticks."""
     votes = evidence.recent_votes
     run = max(1, run_updates)
     after, before = votes[-run:], votes[-run - _BASELINE_VOTE_UPDATES : -run]
@@ -1781,25 +1785,38 @@ def _baseline_vote(
     if len(periods) < _BASELINE_VOTE_UPDATES // 2 or n_after < 5:
         return None, 0.0, ""
     ticks_per_period = n_before / len(periods)
-    moved, z = [], []
+    moved, z, se_of = [], [], []
     for i in (1, 2):
-        level = sum(v[i] for v in periods) / n_before
+        # robust (median, MAD): a period or two of a turn's end that passed as steady
+        # would set both the level and its spread
         period_means = np.array([v[i] / v[0] for v in periods])
-        sigma_tick = float(np.std(period_means, ddof=1)) * math.sqrt(ticks_per_period)
+        level = float(np.median(period_means))
+        mad = float(np.median(np.abs(period_means - level)))
+        sigma_tick = _MAD_TO_SIGMA * mad * math.sqrt(ticks_per_period)
         move = sum(v[i] for v in after) / n_after - level
         se = sigma_tick * math.sqrt(1.0 / n_after + 1.0 / n_before)
         moved.append(move)
+        se_of.append(se)
         z.append(move / se if se > 0.0 else 0.0)
     llr = z[0] ** 2 - z[1] ** 2
+    # the third hypothesis: the accelerometer's own level moved, both differences alike
+    # (-2 ln L with their common move fitted, weights 1 / se^2)
+    if min(se_of) > 0.0:
+        w_g, w_w = 1.0 / se_of[0] ** 2, 1.0 / se_of[1] ** 2
+        common = (w_g * moved[0] + w_w * moved[1]) / (w_g + w_w)
+        accel_fit = w_g * (moved[0] - common) ** 2 + w_w * (moved[1] - common) ** 2
+    else:
+        accel_fit = 0.0
     words = (
         f"against the lateral accelerometer's a_y/v, from the {len(periods)} updates before "
         f"the change to its {n_after} steady ticks, the gyro moved "
         f"{math.degrees(moved[0]):+.2f} deg/s (z {z[0]:+.1f}), the wheels "
         f"{math.degrees(moved[1]):+.2f} deg/s (z {z[1]:+.1f}): 2 ln LR gyro:wheels {llr:+.1f}"
     )
-    if llr > _BASELINE_VOTE_STRONG and moved[0] * nu < 0.0:
+    strong = _BASELINE_VOTE_STRONG
+    if llr > strong and accel_fit - z[1] ** 2 > strong and moved[0] * nu < 0.0:
         return "gyro", moved[0], words
-    if -llr > _BASELINE_VOTE_STRONG and moved[1] * nu > 0.0:
+    if -llr > strong and accel_fit - z[0] ** 2 > strong and moved[1] * nu > 0.0:
         return "wheels", moved[1], words
     return None, 0.0, words
 

@@ -311,16 +311,20 @@ def test_a_bias_step_after_a_turn_is_named_by_the_gyro_moving_against_the_accele
     assert "2 ln LR gyro:wheels +" in first["text"]
 
 
-def _votes(gyro_rps: float, wheels_rps: float, *, updates: int = 30, run: int = 10) -> Any:
+def _votes(
+    gyro_rps: float, wheels_rps: float, *, updates: int = 30, run: int = 10, odd: int = 0
+) -> Any:
     """Evidence whose last ``run`` of ``updates`` periods (10 steady ticks each) moved the
     gyro's and the wheels' rate against a_y / v by the given amounts, on a noise of
-    0.01 rad/s per tick."""
+    0.01 rad/s per tick; ``odd`` periods at the start of the baseline are off by 0.1 rad/s
+    in both (a turn's end that passed as steady)."""
     rng = np.random.default_rng(7)
     votes = []
     for k in range(updates):
         after = k >= updates - run
-        g = rng.normal(0.0, 0.01, 10) + (gyro_rps if after else 0.0)
-        w = rng.normal(0.0, 0.01, 10) + (wheels_rps if after else 0.0)
+        off = 0.1 if updates - run - 20 <= k < updates - run - 20 + odd else 0.0
+        g = rng.normal(0.0, 0.01, 10) + (gyro_rps if after else off)
+        w = rng.normal(0.0, 0.01, 10) + (wheels_rps if after else off)
         votes.append((10, float(g.sum()), float(w.sum())))
     return AlarmEvidence(recent_votes=tuple(votes))
 
@@ -337,6 +341,8 @@ def test_the_baseline_vote_names_the_sensor_that_moved_alone() -> None:
     assert _baseline_vote(_votes(0.02, 0.02), 10, nu=-1e-3)[0] is None
     # too few periods before the change to take a level from
     assert _baseline_vote(_votes(0.02, 0.0, updates=15), 10, nu=-1e-3) == (None, 0.0, "")
+    # two odd periods in the baseline set neither its level nor its spread
+    assert _baseline_vote(_votes(0.01, 0.0, odd=2), 10, nu=-1e-3)[0] == "gyro"
 
 
 def test_a_run_of_some_classes_draws_the_events_of_a_run_of_all() -> None:
