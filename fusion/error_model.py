@@ -1749,8 +1749,9 @@ _BASELINE_VOTE_UPDATES = 20
 each sensor's level against the accelerometer"""
 _MAD_TO_SIGMA = 1.4826  # the normal distribution's sigma per median absolute deviation
 _BASELINE_VOTE_STRONG = 6.0
-"""2 ln of the likelihood ratio of "the gyro moved" against "the wheels moved" beyond which
-the vote names one: "strong" on Kass & Raftery's scale, as :data:`_SHAPE_STRONG_BIC`"""
+"""2 ln of the likelihood ratio by which one sensor's "it moved" must beat each of the two
+other hypotheses for the vote to name it: "strong" on Kass & Raftery's scale, as
+:data:`_SHAPE_STRONG_BIC`"""
 
 
 def _baseline_vote(
@@ -1800,7 +1801,9 @@ def _baseline_vote(
         z.append(move / se if se > 0.0 else 0.0)
     llr = z[0] ** 2 - z[1] ** 2
     # the third hypothesis: the accelerometer's own level moved, both differences alike
-    # (-2 ln L with their common move fitted, weights 1 / se^2)
+    # (-2 ln L with their common move fitted, weights 1 / se^2; the two share the
+    # accelerometer's noise, taken as independent: a common-mode wobble then reads as
+    # this hypothesis, which only makes the vote abstain more)
     if min(se_of) > 0.0:
         w_g, w_w = 1.0 / se_of[0] ** 2, 1.0 / se_of[1] ** 2
         common = (w_g * moved[0] + w_w * moved[1]) / (w_g + w_w)
