@@ -353,6 +353,28 @@ def alarm_from_text(t_s: float, text: str) -> Alarm | None:
     return None
 
 
+def case_rng(kind: str, run_seed: int) -> np.random.Generator:
+    """The draws of run ``run_seed`` of ``kind``, seeded by the class's place among all
+    classes (CLASSES, then clean), not in ``--classes``: a run of some classes draws the
+    events a run of all of them does."""
+    return np.random.default_rng([run_seed, (*CLASSES, "clean").index(kind)])
+
+
+def simulator_config(seed: int, faults: Sequence[dict[str, Any]] = ()) -> tuple[Any, Any]:
+    """(the default PosdConfig, its HalConfig for the virtual robot driving
+    :data:`SCENARIO` with seed ``seed``, no random slip bursts or bumps, and ``faults``)."""
+    from services.config import load_config
+
+    options = {
+        "scenario": SCENARIO.model_dump(mode="json"),
+        "seed": seed,
+        "params": NO_EVENT_PARAMS,
+        "faults": list(faults),
+    }
+    cfg = load_config(None, environ={})
+    return cfg, cfg.hal.model_copy(update={"options": options})
+
+
 def simulate_case(kind: str, seed: int, rng: np.random.Generator) -> dict[str, Any]:
     """One run of ``kind`` (an event class or ``clean``): the event and the alarms."""
     from daq.pipeline import RECORDS_STATE, ChannelInfo, Pipeline, backend_ticks, run_offline
@@ -360,17 +382,9 @@ def simulate_case(kind: str, seed: int, rng: np.random.Generator) -> dict[str, A
     from fusion.types import Pose2D
     from hal.clock import WallClock
     from hal.types import ChannelKind
-    from services.config import load_config
 
     event = draw_event(kind, rng)
-    options = {
-        "scenario": SCENARIO.model_dump(mode="json"),
-        "seed": seed,
-        "params": NO_EVENT_PARAMS,
-        "faults": list(event.faults) if event else [],
-    }
-    cfg = load_config(None, environ={})
-    hal_cfg = cfg.hal.model_copy(update={"options": options})
+    cfg, hal_cfg = simulator_config(seed, event.faults if event else ())
     backend = _InjectingBackend(hal_cfg)
     backend.event = event
     backend.open()
@@ -639,16 +653,8 @@ def run(
         "duration_s": SCENARIO.duration_s,
         "classes": {},
     }
-    every = (*CLASSES, "clean")
     for kind in (*classes, "clean"):
-        # the draws seeded by the class's place in CLASSES, not in --classes: a run of
-        # some classes draws the events a run of all of them does
-        index = every.index(kind)
-        cases = []
-        for r in range(runs):
-            run_seed = seed + r
-            rng = np.random.default_rng([run_seed, index])
-            cases.append(simulate_case(kind, run_seed, rng))
+        cases = [simulate_case(kind, seed + r, case_rng(kind, seed + r)) for r in range(runs)]
         if kind == "clean":
             minutes = runs * SCENARIO.duration_s / 60.0
             alarms = [dict(a, seed=c["seed"]) for c in cases for a in c["alarms"]]

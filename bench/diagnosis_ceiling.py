@@ -88,26 +88,20 @@ ONSET_STEP_S = 0.1
 
 @dataclass(frozen=True)
 class Residuals:
-    """One clean run's yaw-rate residuals against the gyro, rad/s per 10 ms sample."""
+    """One clean run's yaw-rate residuals against the gyro, summed from the run's start
+    (element k: over its first k 10 ms samples), as :func:`window_sums` reads them."""
 
-    t_s: Array
-    wheels: Array  # omega_wheels - omega_gyro (true radii and track), rad/s
-    accel: Array  # (a_y - L domega) / v - omega_gyro, rad/s; 0 where v is low
-    speed: Array  # true speed, m/s
-    moving: Mask  # v > MIN_SPEED_MPS (the samples R_a holds)
+    t_s: Array  # the samples' times, s
+    wheels: Array  # sum of (omega_wheels - omega_gyro) dt (true radii and track), rad
+    accel: Array  # sum of ((a_y - L domega) / v - omega_gyro) dt where v > MIN_SPEED_MPS, rad
+    moving: Array  # time with v > MIN_SPEED_MPS (the samples the accelerometer's sum holds), s
 
 
 def _backend_params() -> Any:
     from hal.virtual.backend import VirtualBackend
-    from services.config import load_config
 
-    cfg = load_config(None, environ={})
-    options = {
-        "scenario": diagnosis.SCENARIO.model_dump(mode="json"),
-        "seed": 0,
-        "params": diagnosis.NO_EVENT_PARAMS,
-    }
-    backend = VirtualBackend(cfg.hal.model_copy(update={"options": options}))
+    _cfg, hal_cfg = diagnosis.simulator_config(0)
+    backend = VirtualBackend(hal_cfg)
     return backend.params, backend.scenario
 
 
@@ -158,7 +152,12 @@ def clean_residuals(params: Any, scenario: Any, seed: int) -> Residuals:
     # but not the accelerometer's (it takes that from the data before the onset)
     accel = (_fit_out(accel_less_bias, (omega,), moving) + bias_y / safe_v) * moving
     t_s = run.t_ns[1:].astype(np.float64) * 1e-9
-    return Residuals(t_s, wheels, accel, speed, moving)
+
+    def summed(x: Array) -> Array:
+        out: Array = np.concatenate(([0.0], np.cumsum(x) * dt))
+        return out
+
+    return Residuals(t_s, summed(wheels), summed(accel), summed(moving.astype(np.float64)))
 
 
 def window_sums(
@@ -171,9 +170,7 @@ def window_sums(
     estimate of the accelerometer's bias at the onset, from the data (its bias walks by
     ~1 mg in 12 s: 10 mrad/s of a_y / v at 1 m/s, as much as a 0.6 deg/s step).
     """
-    cw = np.concatenate(([0.0], np.cumsum(res.wheels) * dt))
-    ca = np.concatenate(([0.0], np.cumsum(res.accel) * dt))
-    cm = np.concatenate(([0.0], np.cumsum(res.moving) * dt))
+    cw, ca, cm = res.wheels, res.accel, res.moving
     i0 = np.searchsorted(res.t_s, onsets_s)
     i1 = np.searchsorted(res.t_s, onsets_s + window_s)
     ib = np.searchsorted(res.t_s, onsets_s - baseline_s)
@@ -303,10 +300,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         p, lat = oracle(event.size, event.start_s)
         p_all.append(p)
         latencies.append(math.inf if lat is None else lat)
-    index = diagnosis.CLASSES.index("gyro_bias_step")
     bench_p = []
     for r in range(args.runs):
-        event = diagnosis.draw_event("gyro_bias_step", np.random.default_rng([r, index]))
+        event = diagnosis.draw_event("gyro_bias_step", diagnosis.case_rng("gyro_bias_step", r))
         assert event is not None
         bench_p.append(oracle(event.size, event.start_s)[0])
     recall = float(np.mean(p_all))

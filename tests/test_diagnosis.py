@@ -216,8 +216,7 @@ def _bench_draw(kind: str, run: int) -> dict[str, Any]:
     """bench.diagnosis's own case ``run`` of class ``kind`` (its seeds: the same event)."""
     from bench import diagnosis
 
-    rng = np.random.default_rng([run, diagnosis.CLASSES.index(kind)])
-    return diagnosis.simulate_case(kind, run, rng)
+    return diagnosis.simulate_case(kind, run, diagnosis.case_rng(kind, run))
 
 
 @pytest.mark.parametrize("run", [5, 15])
