@@ -345,8 +345,9 @@ def alarm_step(
     (:func:`offset_gain`)."""
     threshold = alarm_threshold(stats, alpha)
     # the offset once the tests are armed (a fit from the first turns of a drive is the
-    # warm-up's, as the scale is)
-    gain = offset_gain(stats, memory_updates) if stats.updates >= arm_updates else 0.0
+    # warm-up's, as the scale is); none to take off where the regressor is 0 (straights)
+    armed_offset = regressor != 0.0 and stats.updates >= arm_updates
+    gain = offset_gain(stats, memory_updates) if armed_offset else 0.0
     if gain != 0.0:
         innovation -= gain * regressor
         nis = innovation * innovation / innovation_variance

@@ -182,7 +182,8 @@ def test_the_bus_faults_of_the_last_second_reach_the_file(
     monkeypatch.setattr(Daemon, "_tick_loop", loop_then_garbage)
     summary, _, messages = _run(tmp_path, {}, seconds=2.0)
     assert counted == [garbage]  # the backend saw them all, after the loop's last look
-    reported = sum(int(n) for n in re.findall(r"\+(\d+) unknown_id", _bus_reports(messages)))
-    print(f"garbage after the loop: {_bus_reports(messages)!r}, bus_faults {summary.bus_faults}")
+    reports = _bus_reports(messages)
+    reported = sum(int(n) for n in re.findall(r"\+(\d+) unknown_id", reports))
+    print(f"garbage after the loop: {reports!r}, bus_faults {summary.bus_faults}")
     assert reported == garbage
     assert summary.bus_faults >= garbage
