@@ -151,7 +151,17 @@ def test_bus_off_and_recovery(tmp_path: Path) -> None:
     print(f"bus-off: {len(bad)} gyro samples marked, reasons {_reasons(back)}")
     assert bad
     assert {raw[i]["reason"] for i in bad} <= {"sequence_gap", "stale"}
-    assert bad[-1] - bad[0] <= 100
+    # a stall of the sampler itself (the machine held the daemon past a value's 50 ms age)
+    # marks the values stale too: right, and not the bus-off's doing (a clean CI run on a
+    # loaded machine: 4 slots missed 1.9 s after the bus-off, 3 samples stale after them)
+    missed = {s for t in back.decoded("/daq/timing") for s in t["missed_slots"]}
+
+    def after_a_stall(i: int) -> bool:
+        tick = raw[i]["tick"]
+        return raw[i]["reason"] == "stale" and any(tick - k in missed for k in range(1, 11))
+
+    episode = [i for i in bad if not after_a_stall(i)]
+    assert episode and episode[-1] - episode[0] <= 100
     assert all(r["valid"] for r in raw[bad[-1] + 1 :])
     assert summary.bus_faults >= 2
 
