@@ -36,7 +36,7 @@ from typing import ClassVar, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from hal.base import Backend, Calibration, ChannelConfig, CounterChannel, RawReader, RawReading
+from hal.base import Backend, Calibration, ChannelConfig, RawReader, RawReading
 from hal.config import CodeChannelConfig, CounterChannelConfig, HalConfig, validate_options
 from hal.errors import ConfigError
 from hal.types import WHEEL_ROLES, Role, Truth
@@ -131,6 +131,32 @@ class VirtualBackend(Backend):
         self._jump_offset: dict[Role, int] = {}
         self._jumps_applied: set[int] = set()
         self._gyro_scale = self.params.nominal_gyro_calibration().scale
+        self._counter_modulus = 1 << self.params.encoder.counter_bits
+        channels = {c.role: c for c in self.config.channels}  # one channel per role
+        self._inverted = frozenset(
+            role for role, c in channels.items() if isinstance(c, CounterChannelConfig) and c.invert
+        )
+        """the wheels whose channel counts the other way (the simulated counter does too)"""
+        faults = list(enumerate(self.options.faults))
+        self._faults_by_wheel: dict[Role, tuple[tuple[int, VirtualFault], ...]] = {
+            role: tuple(
+                (index, f)
+                for index, f in faults
+                if f.role is role and f.kind in ("encoder_stop", "counter_jump")
+            )
+            for role in _COUNT_FIELDS
+        }
+        """each wheel's faults with their index in the options, in order"""
+        self._faults_by_code: dict[Role, tuple[VirtualFault, ...]] = {
+            role: tuple(
+                f
+                for _, f in faults
+                if (f.kind == "adc_stuck" and f.role is role)
+                or (f.kind == "gyro_bias_step" and role is Role.YAW_RATE)
+            )
+            for role in _CODE_FIELDS
+        }
+        """each A/D channel's faults, in order"""
 
     # -- configuration -------------------------------------------------------------------
 
@@ -202,55 +228,62 @@ class VirtualBackend(Backend):
         self.reading = reading
         self.t_ns = t_ns
         t_s = reading.t_ns * 1e-9
-        modulus = 1 << self.params.encoder.counter_bits
-        adc_max = (1 << self.params.adc.bits) - 1
-        faults = self.options.faults
+        modulus = self._counter_modulus
         raw: dict[Role, int] = {}
         for role, attr in _COUNT_FIELDS.items():
-            count = int(getattr(reading, attr))
-            glitch = 0
-            stopped = False
-            for index, fault in enumerate(faults):
-                if fault.role is not role or not fault.active(t_s):
-                    continue
-                if fault.kind == "encoder_stop":
-                    stopped = True
-                elif fault.kind == "counter_jump" and index not in self._jumps_applied:
-                    # once, at the first sample at or after start_s
-                    self._jumps_applied.add(index)
-                    if fault.persistent:
-                        self._jump_offset[role] += fault.counts
-                    else:
-                        glitch += fault.counts
-            if stopped:
-                if role not in self._stopped_at:
-                    self._stopped_at[role] = (count + self._stop_offset[role]) % modulus
-                self._stop_offset[role] = self._stopped_at[role] - count
-            else:
-                self._stopped_at.pop(role, None)
+            count: int = getattr(reading, attr)
+            glitch = self._wheel_faults(role, count, t_s) if self._faults_by_wheel[role] else 0
             value = count + self._stop_offset[role] + self._jump_offset[role] + glitch
-            channel = self._channels.get(role)
-            if isinstance(channel, CounterChannel) and channel.counter_config.invert:
-                value = -value
-            raw[role] = value % modulus
+            raw[role] = (-value if role in self._inverted else value) % modulus
         for role, attr in _CODE_FIELDS.items():
-            code = int(getattr(reading, attr))
-            for fault in faults:
-                if not fault.active(t_s):
-                    continue
-                if fault.kind == "adc_stuck" and fault.role is role:
-                    if fault.code == "low":
-                        code = 0
-                    elif fault.code == "high":
-                        code = adc_max
-                    else:
-                        assert isinstance(fault.code, int)
-                        code = fault.code
-                elif fault.kind == "gyro_bias_step" and role is Role.YAW_RATE:
-                    step = round(fault.bias_rps / self._gyro_scale)
-                    code = min(adc_max, max(0, code + step))
-            raw[role] = code
+            code: int = getattr(reading, attr)
+            raw[role] = self._code_faults(role, code, t_s) if self._faults_by_code[role] else code
         self.raw = raw
+
+    def _wheel_faults(self, role: Role, count: int, t_s: float) -> int:
+        """Apply the wheel's ``encoder_stop`` and ``counter_jump`` faults at ``t_s`` to its
+        stop and jump offsets; returns this sample's one-off glitch, counts."""
+        glitch = 0
+        stopped = False
+        for index, fault in self._faults_by_wheel[role]:
+            if not fault.active(t_s):
+                continue
+            if fault.kind == "encoder_stop":
+                stopped = True
+            elif index not in self._jumps_applied:  # counter_jump
+                # once, at the first sample at or after start_s
+                self._jumps_applied.add(index)
+                if fault.persistent:
+                    self._jump_offset[role] += fault.counts
+                else:
+                    glitch += fault.counts
+        if stopped:
+            if role not in self._stopped_at:
+                self._stopped_at[role] = (count + self._stop_offset[role]) % self._counter_modulus
+            self._stop_offset[role] = self._stopped_at[role] - count
+        else:
+            self._stopped_at.pop(role, None)
+        return glitch
+
+    def _code_faults(self, role: Role, code: int, t_s: float) -> int:
+        """The A/D code of ``role`` after its ``adc_stuck`` and ``gyro_bias_step`` faults
+        active at ``t_s``, applied in their configured order."""
+        adc_max = (1 << self.params.adc.bits) - 1
+        for fault in self._faults_by_code[role]:
+            if not fault.active(t_s):
+                continue
+            if fault.kind == "adc_stuck":
+                if fault.code == "low":
+                    code = 0
+                elif fault.code == "high":
+                    code = adc_max
+                else:
+                    assert isinstance(fault.code, int)
+                    code = fault.code
+            else:  # gyro_bias_step
+                step = round(fault.bias_rps / self._gyro_scale)
+                code = min(adc_max, max(0, code + step))
+        return code
 
     def _truth(self) -> Truth | None:
         return None if self.reading is None else self.reading.truth

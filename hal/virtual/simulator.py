@@ -645,6 +645,19 @@ def _run_from_arrays(
     return SimulationRun(**raw, truth=truth, events=events, seed=seed, scenario_name=name)
 
 
+def _sample_rows(
+    block: dict[str, NDArray[np.generic]],
+) -> tuple[list[tuple[int, ...]], list[tuple[float, ...]]]:
+    """A block's samples as rows of Python numbers: the :class:`RawReading` fields
+    (``_RAW_FIELDS``, ints) and the :class:`TruthSample` fields (floats), in field order.
+    Converted once per block (``tolist``, the values ``int()``/``float()`` give element by
+    element): indexing the arrays per sample and field cost ~6 us a sample, more than
+    building the sample's objects."""
+    raw = (np.asarray(block[name], dtype=np.int64).tolist() for name in _RAW_FIELDS)
+    truth = (np.asarray(block[name], dtype=np.float64).tolist() for name in _TRUTH_FIELDS)
+    return list(zip(*raw, strict=True)), list(zip(*truth, strict=True))
+
+
 class VirtualRobot:
     """The robot, streaming: each :meth:`sample` advances to the next 10 ms instant.
 
@@ -669,7 +682,7 @@ class VirtualRobot:
         self.seed = seed
         self._engine = _Engine(params, scenario, seed)
         self._block_samples = block_samples
-        self._buffer: dict[str, NDArray[np.generic]] = self._engine.initial()
+        self._raw_rows, self._truth_rows = _sample_rows(self._engine.initial())
         self._pos = 0
         self._last_t_ns: int | None = None
 
@@ -684,13 +697,14 @@ class VirtualRobot:
 
     def sample(self) -> RawReading:
         """Advance to the next sample instant and return what the hardware reads there."""
-        if self._pos >= len(self._buffer["index"]):
-            self._buffer = self._engine.block(self._block_samples)
-            self._pos = 0
-        b, k = self._buffer, self._pos
-        self._pos += 1
-        truth = TruthSample(**{name: float(b[name][k]) for name in _TRUTH_FIELDS})
-        reading = RawReading(**{name: int(b[name][k]) for name in _RAW_FIELDS}, truth=truth)
+        k = self._pos
+        if k >= len(self._raw_rows):
+            self._raw_rows, self._truth_rows = _sample_rows(self._engine.block(self._block_samples))
+            k = 0
+        self._pos = k + 1
+        index, t_ns, left, right, gyro, accel_x, accel_y = self._raw_rows[k]
+        truth = TruthSample(*self._truth_rows[k])
+        reading = RawReading(index, t_ns, left, right, gyro, accel_x, accel_y, truth)
         self._last_t_ns = reading.t_ns
         return reading
 
