@@ -65,6 +65,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import NamedTuple
 
 from hal.errors import ConfigError
 
@@ -104,10 +105,10 @@ class UnwrapResult:
     detail: str = ""
 
 
-@dataclass(frozen=True, slots=True)
-class _Step:
+class _Step(NamedTuple):
     """An accepted (or suspect) step: ``counts`` over ``t0_ns .. t1_ns`` and ``reads``
-    reads."""
+    reads. (A named tuple: one is built per accepted read, every tick per counter, and a
+    frozen dataclass costs ~1.0 us to build against ~0.3 us.)"""
 
     counts: int
     t0_ns: int
