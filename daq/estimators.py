@@ -133,11 +133,15 @@ class Estimators:
 
 def covariance_lists(output: Any) -> tuple[list[float], list[float]]:
     """``(pose_covariance, covariance_diagonal)`` of a FusionOutput as lists of Python
-    floats, read from its covariance matrix in one numpy call (its properties of the
-    same names index the matrix element by element: ~12 us a tick instead of ~1)."""
+    floats, a non-finite one 0.0 (:func:`daq.messages.finite_floats`' rule: what the
+    ``/estimate/state`` message holds), read from its covariance matrix in one numpy call
+    (its properties of the same names index the matrix element by element: ~12 us a tick
+    instead of ~1) and checked in one sum."""
     P = output.covariance
     flat, cut = _covariance_indices(P.shape[0])
-    both = P.take(flat).tolist()
+    both: list[float] = P.take(flat).tolist()
+    if not math.isfinite(sum(both)):
+        both = [value if math.isfinite(value) else 0.0 for value in both]
     return both[:cut], both[cut:]
 
 

@@ -613,13 +613,16 @@ class Pipeline:
             stats.distance_m += step
         stats.last_speed_mps = speed
         names, estimates = out.error_names, out.error_estimates
-        errors = dict(zip(names, m.finite_floats(estimates), strict=False))
-        # the stats keep only the finite ones (the message has 0.0 for the others)
-        stats.sensor_errors = errors.copy()
-        if not math.isfinite(sum(estimates)):
-            for name, value in zip(names, estimates, strict=False):
-                if not math.isfinite(value):
-                    stats.sensor_errors.pop(name, None)
+        if math.isfinite(sum(estimates)):  # every estimate finite: one check, the usual tick
+            errors = dict(zip(names, map(float, estimates), strict=False))
+            stats.sensor_errors = errors.copy()
+        else:  # the message has 0.0 for a non-finite one, the stats leave it out
+            errors = dict(zip(names, map(m.finite, estimates), strict=False))
+            stats.sensor_errors = {
+                name: float(value)
+                for name, value in zip(names, estimates, strict=False)
+                if math.isfinite(value)
+            }
         x, y, theta = m.finite(pose.x_m), m.finite(pose.y_m), m.finite(pose.theta_rad)
         if full:
             append(("/estimate/pose", wall_t, m.pose_in_frame(wall_t, NAV_FRAME, x, y, theta)))
@@ -634,11 +637,9 @@ class Pipeline:
             "speed_mps": m.finite(speed),
             "yaw_rate_rps": m.finite(out.yaw_rate_rps),
             "sensor_errors": errors,
-            "covariance_diagonal": dict(
-                zip(out.state_names, m.finite_floats(diagonal), strict=False)
-            ),
+            "covariance_diagonal": dict(zip(out.state_names, diagonal, strict=False)),
             "distance_m": stats.distance_m,
-            "pose_covariance": m.finite_floats(pose_covariance),
+            "pose_covariance": pose_covariance,
             "at_rest": bool(out.at_rest),
         }
         append(("/estimate/state", wall_t, state))
