@@ -56,6 +56,11 @@ from hal.types import ChannelKind, Reason, Role, Sample, Snapshot, Truth
 ChannelConfig = CounterChannelConfig | CodeChannelConfig
 Calibration = CounterCalibration | LinearCalibration
 
+_OK = Reason.OK
+_COUNTER, _CODE = ChannelKind.COUNTER, ChannelKind.CODE
+"""the members every read uses, looked up once: on Python 3.11 ``Reason.OK`` is an
+attribute lookup through the enum's class, ~0.15 us, and a tick made 15 of them"""
+
 
 @dataclass(frozen=True, slots=True)
 class RawReading:
@@ -138,7 +143,7 @@ class Channel(abc.ABC):
                 f"value is {(now - raw.t_ns) / 1e6:.1f} ms old "
                 f"(stale after {self._stale_ns / 1e6:.1f} ms)",
             )
-        if sample.valid and raw.reason is not Reason.OK:
+        if sample.valid and raw.reason is not _OK:
             sample = self._refuse(sample, raw.reason, raw.detail or raw.reason.value)
         if not sample.valid:
             self.faults += 1
@@ -193,11 +198,11 @@ class CounterChannel(Channel):
         return Sample(
             self.name,
             self.role,
-            ChannelKind.COUNTER,
+            _COUNTER,
             raw,
             count * self.metres_per_count,
             t_ns,
-            reason is Reason.OK,
+            reason is _OK,
             reason,
             count,
             detail,
@@ -215,7 +220,7 @@ class CounterChannel(Channel):
                 f"0..{self._modulus - 1}",
             )
         result = self.unwrapper.update(value, raw.t_ns)
-        reason = Reason.OK if result.ok else Reason.COUNTER_JUMP
+        reason = _OK if result.ok else Reason.COUNTER_JUMP
         return self._sample(value, raw.t_ns, reason, result.count, result.detail)
 
     def _invalid(self, t_ns: int, reason: Reason, detail: str) -> Sample:
@@ -260,11 +265,11 @@ class CodeChannel(Channel):
         return Sample(
             self.name,
             self.role,
-            ChannelKind.CODE,
+            _CODE,
             code,
             value,
             t_ns,
-            reason is Reason.OK,
+            reason is _OK,
             reason,
             None,
             detail,
@@ -314,7 +319,7 @@ class CodeChannel(Channel):
                 Reason.STUCK,
                 f"code {code} unchanged for {self._stuck_for_ns * 1e-9:.2f} s",
             )
-        return self._sample(code, value, t_ns, Reason.OK)
+        return self._sample(code, value, t_ns, _OK)
 
     def _invalid(self, t_ns: int, reason: Reason, detail: str) -> Sample:
         return self._sample(None, math.nan, t_ns, reason, detail)
