@@ -29,6 +29,9 @@ from hal.types import ChannelKind, Role
 _WHEELS = (Role.LEFT_WHEEL, Role.RIGHT_WHEEL)
 _FILTERED = (Role.YAW_RATE, Role.ACCEL_X, Role.ACCEL_Y)
 _ROLES: dict[object, Role] = {r.value: r for r in Role}
+_COUNTER = ChannelKind.COUNTER
+"""looked up once: on Python 3.11 an enum member is an attribute lookup through its
+class (~0.15 us), and :meth:`TickBlock.add` runs for every recorded sample"""
 
 
 @dataclass
@@ -59,7 +62,7 @@ class TickBlock:
         if cols is None:
             kind = ChannelKind.COUNTER if counter else ChannelKind.CODE
             cols = self.roles[role] = RoleColumns(kind)
-        cols.value.append(message["travel_m" if cols.kind is ChannelKind.COUNTER else "value"])
+        cols.value.append(message["travel_m" if cols.kind is _COUNTER else "value"])
         cols.t_ns.append(message["t_ns"])
         cols.valid.append(message["valid"])
         cols.pos.append(pos)
