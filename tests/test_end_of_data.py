@@ -128,6 +128,10 @@ class McapFacts:
     counts: dict[str, int]
     last_state: dict[str, Any]
     diagnostics: list[str]
+    first_tick_frames_until_ns: int | None
+    """the log time (the interface's timestamp, preserved from the recording) of the last
+    /raw/can frame the first tick drained: a timed replay plays from the backend's open, so
+    what was played before the first tick arrives with it"""
 
 
 def _read_mcap(path: Path) -> McapFacts:
@@ -144,7 +148,16 @@ def _read_mcap(path: Path) -> McapFacts:
             json.loads(msg.data)["message"]
             for _s, _c, msg in reader.iter_messages(topics=["/diagnostics"])
         ]
-    return McapFacts(True, counts, states[-1] if states else {}, diagnostics)
+        first_tick: int | None = None
+        until_ns: int | None = None
+        for _s, _c, msg in reader.iter_messages(topics=["/raw/can"]):
+            frame = json.loads(msg.data)
+            if first_tick is None:
+                first_tick = frame["t_ns"]
+            if frame["t_ns"] != first_tick:
+                break
+            until_ns = max(until_ns or 0, round(frame["timestamp_s"] * 1e9))
+    return McapFacts(True, counts, states[-1] if states else {}, diagnostics, until_ns)
 
 
 def _in_process(out: Path, environ: dict[str, str], *, offline: bool) -> RunSummary:
@@ -305,11 +318,15 @@ def test_timed_replay_of_a_short_log_ends_after_its_last_frame(tmp_path: Path) -
     s = json.loads(summary_path.read_text())
     assert s["stopped_by"] == STOPPED_BY_END_OF_DATA
     assert s["stop_reason"].startswith("end of recorded data at tick ")
-    # it ran through the log: every slot of its span came (sampled or missed), and every
-    # can0 frame of it reached /raw/can before the run ended
-    span_slots = (facts.last_ns - facts.first_ns) // PERIOD_NS
-    assert s["ticks"] + s["missed"] >= span_slots
+    # it ran through the log: every slot of its span from the first tick on came (sampled
+    # or missed), and every can0 frame of it reached /raw/can before the run ended. The
+    # replay plays from the backend's open, which comes before the first tick by however
+    # long the start took (more on a loaded machine): the frames played until then come
+    # with the first tick, and the slots are counted from the last of them.
     mcap = _read_mcap(only_mcap(out))
+    assert mcap.first_tick_frames_until_ns is not None
+    span_slots = (facts.last_ns - mcap.first_tick_frames_until_ns) // PERIOD_NS
+    assert s["ticks"] + s["missed"] >= span_slots
     assert mcap.finished
     assert mcap.counts["/raw/can"] == facts.can0_frames
     assert mcap.last_state["tick"] == int(s["stop_reason"].rsplit(" ", 1)[1])
