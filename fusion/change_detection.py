@@ -49,11 +49,13 @@ innovations:
   white (the robot's, ~15x over-modelled, have a lag-1 correlation rho of ~0.5), and a
   CUSUM on correlated residuals drifts: each residual is divided by the square root of
   its long-run variance factor (1 + rho) / (1 - rho) (AR(1)), rho learnt online.
-- Normal need not be zero-mean: a car in a steady turn offsets Eq. 11's innovation in
-  proportion to v a_y T (load transfer, slip angles). The caller passes that regressor;
-  the offset factor is learnt by weighted least squares on the normal updates and taken
-  off before every test once armed and significant (:func:`alarm_step`,
-  :func:`offset_gain`).
+- Normal need not be zero-mean: a car in a turn offsets Eq. 11's innovation by its load
+  transfer's slip, c v a_y per second of unknown factor c, and the filter absorbs part of
+  it into the wheel scales and gives it back in the straight after the turn. The caller
+  passes the filter's own response to that input per unit of c (its innovation
+  signature: ``fusion.error_model._turn_signature``) as a regressor; c is learnt by
+  weighted least squares on the normal updates and the offset taken off before every
+  test once armed and significant (:func:`alarm_step`, :func:`offset_gain`).
 - Until the statistics have learnt from ``alarm_arm_updates`` updates in motion (the
   time to learn the tail's first exceedances) the transient test assumes the heaviest
   tail posd has met on a real vehicle, ``WARM_UP_TAIL_INDEX`` (Hill estimates of whole
@@ -187,7 +189,18 @@ CUSUM_CLIP = 3.0
 """each normalised residual is clipped at +-3 sigma before it enters the CUSUM"""
 WARM_UP_TAIL_INDEX = 0.8
 """xi of the warm-up threshold (see the module doc)"""
-_PRIOR_UPDATES = 20.0  # weight of the priors, in updates (m) ...
+SENSOR_PRIOR_UPDATES = 20.0
+"""weight of the prior m = 1, in updates, where the filter's noise model is a sensor's
+specified noise (the gyro at rest): a chi-square prior worth n0 updates claims m to a
+relative sigma of sqrt(2 / n0), here +-32 %"""
+BOUND_PRIOR_UPDATES = 5.0
+"""... and where it is a bound rather than a measurement (Eq. 11: the wheels' heading
+noise, never below its specification): +-63 %. That model is off by factors, not by a
+third (the virtual robot's mean NIS is 0.07, a real car's innovations heavy-tailed), and
+20 updates of a prior m = 1 still held the learnt m at ~0.2 when the alarms armed (100
+updates), so a 1.1 deg/s gyro bias step shifted the innovation by 1.2 learnt sigma
+instead of ~4 (bench.diagnosis, issue 18). Worth 5 updates, the prior is 5 % of the
+evidence at arming."""
 _PRIOR_TAIL_UPDATES = 100.0  # ... in updates (lam: one prior exceedance at 0.01) ...
 _PRIOR_EXCEEDANCES = 5.0  # ... and in exceedances (xi)
 
@@ -301,7 +314,9 @@ OFFSET_SIGNIFICANCE = 3.0
 """the learnt offset factor c is applied once it is this many standard errors from 0"""
 
 
-def offset_gain(stats: AlarmStatistics, memory_updates: int) -> float:
+def offset_gain(
+    stats: AlarmStatistics, memory_updates: int, prior_updates: float = SENSOR_PRIOR_UPDATES
+) -> float:
     """The learnt offset factor c of :func:`alarm_step`'s regressor, or 0 while it is not
     significant: its standard error is sqrt(m / (n x2)), n the statistics' effective
     number of updates and x2 the mean of x^2 / S (a weighted least-squares fit on few or
@@ -309,7 +324,7 @@ def offset_gain(stats: AlarmStatistics, memory_updates: int) -> float:
     if stats.offset_xx <= 0.0:
         return 0.0
     gain = stats.offset_xy / stats.offset_xx
-    n = min(float(memory_updates), _PRIOR_UPDATES + stats.updates)
+    n = min(float(memory_updates), prior_updates + stats.updates)
     se = math.sqrt(stats.scale / (n * stats.offset_xx))
     return gain if abs(gain) > OFFSET_SIGNIFICANCE * se else 0.0
 
@@ -325,21 +340,25 @@ def alarm_step(
     arm_updates: int,
     memory_updates: int,
     regressor: float = 0.0,
+    prior_updates: float = SENSOR_PRIOR_UPDATES,
 ) -> tuple[AlarmStatistics, AlarmVerdict]:
     """One update through the alarm tests of a source; ``learn``: the update is in
     motion with valid sensors (the statistics learn from it, and the tests may fire).
 
     alpha: the per-update false-alarm probability of each test. memory_updates: the
     statistics' memory (a plain mean until then). arm_updates: updates learnt from before
-    the tests may fire.
+    the tests may fire. prior_updates: the weight of the prior m = 1
+    (:data:`SENSOR_PRIOR_UPDATES` or :data:`BOUND_PRIOR_UPDATES`).
 
     regressor: x, what the innovation's *normal* mean is proportional to (a scalar
-    source; 0: none). Normal is not always zero-mean: in a steady turn a car's inner
-    wheel slips more than its outer one (load transfer; tyre slip angles), so Eq. 11's
-    innovation sits at an offset proportional to v a_y T for as long as the turn lasts
-    (the virtual robot, 1 m/s in a -8 deg turn: +0.7 mrad against a spread of 0.5 mrad
-    around it). Learnt as a spread, that offset inflated the scale and hid a bias step
-    in a turn for 5 s (bench.diagnosis). So the tests see nu - c x, with c the weighted
+    source; 0: none). Normal is not always zero-mean: in a turn a car's inner wheel
+    slips more than its outer one (load transfer; tyre slip angles), so Eq. 11's
+    innovation sits at an offset while the turn lasts (the virtual robot, 1 m/s in a
+    -8 deg turn: -1 mrad against a spread of 0.5 mrad around it), and at one of the other
+    sign for ~2 s after it, as the filter gives back what it put into the wheel scales.
+    Learnt as a spread, that offset inflated the scale and hid a bias step in a turn for
+    5 s (bench.diagnosis); the caller passes the filter's response to the turn per unit
+    of c (``fusion.error_model._turn_signature``). So the tests see nu - c x, with c the weighted
     least-squares fit of nu on x over the normal updates (weights 1 / S, the same memory
     and the same pause while a CUSUM climbs as the scale), applied once it is significant
     (:func:`offset_gain`)."""
@@ -347,7 +366,7 @@ def alarm_step(
     # the offset once the tests are armed (a fit from the first turns of a drive is the
     # warm-up's, as the scale is); none to take off where the regressor is 0 (straights)
     armed_offset = regressor != 0.0 and stats.updates >= arm_updates
-    gain = offset_gain(stats, memory_updates) if armed_offset else 0.0
+    gain = offset_gain(stats, memory_updates, prior_updates) if armed_offset else 0.0
     if gain != 0.0:
         innovation -= gain * regressor
         nis = innovation * innovation / innovation_variance
@@ -385,7 +404,7 @@ def alarm_step(
     # normal scale or correlation (learnt from, it would hide itself)
     n = stats.updates + 1
     climbing = max(stats.positive, stats.negative) > h / 4.0
-    w = 0.0 if climbing else 1.0 / min(float(memory_updates), _PRIOR_UPDATES + n)
+    w = 0.0 if climbing else 1.0 / min(float(memory_updates), prior_updates + n)
     w_rho = 0.0 if climbing else 1.0 / min(float(memory_updates), _PRIOR_TAIL_UPDATES + n)
     w_rate = 1.0 / min(float(memory_updates), _PRIOR_TAIL_UPDATES + n)
     u_level = exceedance_level() * stats.scale

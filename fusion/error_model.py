@@ -57,6 +57,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from fusion import kalman, plausibility
 from fusion.change_detection import (
+    BOUND_PRIOR_UPDATES,
     SHAPE_BEFORE_UPDATES,
     SHAPE_UPDATES,
     AlarmStatistics,
@@ -554,6 +555,10 @@ class RestAccumulator(NamedTuple):
 _NO_REST = RestAccumulator()
 
 
+_NO_SIGNATURE = np.zeros(S.SIZE)
+_NO_SIGNATURE.flags.writeable = False
+
+
 class FilterState(NamedTuple):
     """Everything the filter carries from one tick to the next (immutable; named tuples
     rather than frozen dataclasses here because they are rebuilt every tick and a tuple
@@ -598,6 +603,9 @@ class FilterState(NamedTuple):
     alarm_evidence: AlarmEvidence = AlarmEvidence()
     rest_alarm: AlarmStatistics = AlarmStatistics()  # the zero-velocity update's gyro row
     rest_alarm_clear: int = 0
+    # what a turn's load transfer does to the estimation error, per unit of its factor
+    # (see _turn_signature): Eq. 11's regressor for the alarm tests
+    turn_signature: Array = _NO_SIGNATURE
 
 
 class FusionOutput(NamedTuple):
@@ -1182,6 +1190,7 @@ def step(
         1.0 if accel_ok else params.deweight_factor,
     )
     P = kalman.predict_covariance(state.P, F, Q)
+    signature = _turn_signature(state.turn_signature, F, speed, yaw_rate, dt, wheels_ok and gyro_ok)
     if blind:
         # Held still while it may be moving at up to the speed it had: the position's
         # 1-sigma grows as that speed times the time without wheel data.
@@ -1286,6 +1295,9 @@ def step(
         statuses: tuple[UpdateStatus, ...] = ()
         wheel_event_open = state.wheel_event_open
     else:
+        # Eq. 11's innovation offset per unit of the load-transfer factor (H sigma before
+        # the period's updates, the first of which is Eq. 11)
+        turn_regressor = float(signature[S.TH_E] - signature[S.TH_G])
         (
             solutions,
             new_cal,
@@ -1294,6 +1306,7 @@ def step(
             suspicion,
             cusum,
             clear_streak,
+            signature,
         ) = _update_and_feed_back(
             consts,
             solutions,
@@ -1315,6 +1328,7 @@ def step(
             [],  # the gate's own verdicts are not reported
             rest if fuse_rest else None,
             watch,
+            signature,
         )
         for st in statuses:
             if st.source == "odometry_gyro_heading":
@@ -1360,6 +1374,7 @@ def step(
                     learn,
                     evidence,
                     watch,
+                    turn_regressor,
                 )
             elif st.source == "zero_velocity":
                 open_events, rest_alarm, rest_alarm_clear = _rest_gyro_alarm(
@@ -1434,6 +1449,7 @@ def step(
         evidence,
         rest_alarm,
         rest_alarm_clear,
+        signature,
     )
     pose = Pose2D(
         frame.t_ns, solutions.x_e, solutions.y_e, solutions.theta_g + yaw_rate * heading_delay_s
@@ -1897,6 +1913,7 @@ def _heading_alarm(
     learn: bool,
     evidence: AlarmEvidence,
     watch: plausibility.PlausibilityState | None,
+    turn_regressor: float = 0.0,
 ) -> tuple[OpenEvents, AlarmStatistics, int]:
     """The reported events of Eq. 11 (issue 18): the alarm tests of
     :func:`fusion.change_detection.alarm_step` on this update's innovation, and, when one
@@ -1951,11 +1968,8 @@ def _heading_alarm(
     period_s = consts.period_ticks * consts.dt
     alpha = params.alarm_rate_per_min * period_s / 60.0
     nu = st.innovation[0]
-    # what a turn's load transfer offsets the innovation by is proportional to v a_y T
-    # (the wheels' low-passed speed and turn rate; alarm_step learns the factor)
-    turn = 0.0
-    if watch is not None and math.isfinite(watch.speed_lp_mps):
-        turn = watch.speed_lp_mps**2 * watch.turn_rate_lp_rps * period_s
+    # what a turn's load transfer offsets the innovation by: the filter's own response to
+    # it per unit of its factor (_turn_signature; alarm_step learns the factor)
     stats, verdict = alarm_step(
         stats,
         st.nis,
@@ -1965,7 +1979,8 @@ def _heading_alarm(
         learn=learn,
         arm_updates=params.alarm_arm_updates,
         memory_updates=params.alarm_memory_updates,
-        regressor=turn,
+        regressor=turn_regressor,
+        prior_updates=BOUND_PRIOR_UPDATES,
     )
     t_ns = st.t_ns
     left_still = evidence.left_still_ticks > 0
@@ -2123,6 +2138,51 @@ def _heading_alarm(
     return open_events, stats, clear
 
 
+def _turn_signature(
+    signature: Array, F: Array, speed: float, yaw_rate: float, dt: float, sensed: bool
+) -> Array:
+    """One tick of the *signature* of a turn's load transfer (issue 18): what it does to
+    the filter's estimation error, per unit of its unknown factor c.
+
+    In a turn a car's load moves to its outer wheels, and the inner wheel slips more (on
+    the robot's foam tyres; on radial car tyres much less): the wheels' heading gains c
+    v a_y per second (a_y = v omega), an input the filter does not model. Its effect on
+    the innovations is not c v a_y T alone: the filter absorbs part of it into the wheel
+    scales while the turn lasts (the offset decays) and gives that back after it (the
+    offset changes sign in the straight that follows; bench.diagnosis' clean runs: -1 mrad
+    in the turn, then +1 mrad for 2 s). Those are the innovations' *failure signature* of
+    an additive input (Willsky & Jones 1976, the GLR detector): the estimation error the
+    input causes follows e(k+1) = F (I - K H) e(k) + G u(k), linear in c, so with
+    sigma(k) its value for c = 1, Eq. 11's innovation carries c H sigma (k). This propagates
+    sigma through this tick's F and adds the input u = v^2 omega dt to the odometry
+    heading's error (only while the wheels and the gyro are valid: the turn rate is the
+    gyro's); :func:`_through_update` applies each fused update's (I - K H). Only the
+    alarm tests use it (as their regressor, c learnt there: no vehicle's factor is
+    assumed); the filter's estimates do not depend on it."""
+    moved: Array = F.dot(signature)
+    if sensed:
+        moved[S.TH_E] += speed * speed * yaw_rate * dt
+    return moved
+
+
+def _through_update(
+    signature: Array, P: Array, H: Array, consider: NDArray[np.bool_] | None, R: Array
+) -> Array:
+    """``signature`` after an update from covariance P: (I - K H) sigma with the update's
+    gain K = P H^T (H P H^T + R)^-1, its consider rows zero (:func:`kalman.update`'s)."""
+    PHt = P.dot(H.T)
+    seen = H.dot(signature)
+    if seen.shape[0] == 1:  # (a scalar aid: S^-1 H sigma without a factorisation)
+        weights = seen / (H.dot(PHt).item() + R.item())
+    else:
+        weights = np.linalg.solve(H.dot(PHt) + R, seen)
+    correction: Array = PHt.dot(weights)  # K H sigma = P H^T (S^-1 H sigma)
+    if consider is not None:
+        correction[consider] = 0.0
+    out: Array = signature - correction
+    return out
+
+
 def _update_and_feed_back(
     consts: _TickConstants,
     solutions: Solutions,
@@ -2144,6 +2204,7 @@ def _update_and_feed_back(
     events: list[ChangeEvent],
     rest: RestAccumulator | None = None,
     watch: plausibility.PlausibilityState | None = None,
+    signature: Array = _NO_SIGNATURE,
 ) -> tuple[
     Solutions,
     Calibration,
@@ -2152,10 +2213,12 @@ def _update_and_feed_back(
     OpenEvents,
     CusumState,
     int,
+    Array,
 ]:
     """The updates of one period (Eqs. 11 and 12, the lateral aid, the zero-velocity
     update over ``rest``'s ticks) and the feedback; appends the change events to
-    ``events``."""
+    ``events``. ``signature`` (see :func:`_turn_signature`) goes through every fused
+    update's (I - K H) and is returned with the rest."""
     params = consts.params
     consider = consts.consider
     statuses: list[UpdateStatus] = []
@@ -2166,7 +2229,7 @@ def _update_and_feed_back(
     # Eq. 11 is cumulative, so the heading difference of a skipped period is fused by the
     # next update in motion.
     if gyro_ok and acc.rest_ticks < acc.ticks:
-        x, P, st, open_events, cusum, clear_streak, evs = _heading_update(
+        x, P, st, open_events, cusum, clear_streak, evs, fused_from = _heading_update(
             x,
             P,
             solutions,
@@ -2184,6 +2247,8 @@ def _update_and_feed_back(
             watch,
         )
         statuses.append(st)
+        if st.fused:
+            signature = _through_update(signature, fused_from[0], _H_EQ11, consider, fused_from[1])
         if evs:
             events.extend(evs)
     # --- Eq. 12: odometry position vs accelerometer position -----------------------
@@ -2199,6 +2264,7 @@ def _update_and_feed_back(
         )
         H = _H_EQ12
         R = consts.eq12_R
+        P_prior = P
         x, P, st = kalman.update(
             x,
             P,
@@ -2211,6 +2277,8 @@ def _update_and_feed_back(
             gate_probability=params.gate_probability,
         )
         statuses.append(st)
+        if st.fused:
+            signature = _through_update(signature, P_prior, H, consts.eq12_consider, R=R)
         if st.rejected:  # the accelerometer solution has diverged: re-seed it
             P[S.X_A, :] = P[S.X_E, :]
             P[:, S.X_A] = P[:, S.X_E]
@@ -2218,6 +2286,7 @@ def _update_and_feed_back(
             P[:, S.Y_A] = P[:, S.Y_E]
             P[S.X_A, S.X_A] += 1.0
             P[S.Y_A, S.Y_A] += 1.0
+            signature = _through_update(signature, P, H, consts.eq12_consider, R=R)
             x, P, st2 = kalman.update(
                 x,
                 P,
@@ -2243,6 +2312,7 @@ def _update_and_feed_back(
         H[0, S.EPS_R] = -0.5 * w_mean * acc.sum_right_speed / n
         H[0, S.EPS_L] = -0.5 * w_mean * acc.sum_left_speed / n
         r = params.lateral_sigma_mps2**2 + consts.densities[1] ** 2 / (n * dt)
+        P_prior = P
         x, P, st = kalman.update(
             x,
             P,
@@ -2255,6 +2325,8 @@ def _update_and_feed_back(
             gate_probability=params.gate_probability,
         )
         statuses.append(st)
+        if st.fused:
+            signature = _through_update(signature, P_prior, H, consider, R=np.array([[r]]))
     # --- zero-velocity update over the stop's ticks not yet fused ----------------------
     # The speed is zero; the mean raw gyro rate and specific force of the quiet ticks
     # since the last update are the biases (less the calibration already fed back). The
@@ -2278,6 +2350,7 @@ def _update_and_feed_back(
             values.append(rest.sum_accel_x / n - cal.accel_bias_x_mps2)
             values.append(rest.sum_accel_y / n - cal.accel_bias_y_mps2)
         if values:
+            signature = _through_update(signature, P, rows.H, consider, R=rows.R)
             x, P, st = kalman.update(
                 x,
                 P,
@@ -2311,7 +2384,7 @@ def _update_and_feed_back(
         cal.accel_bias_y_mps2 + dx[S.B_AY],
         cal.gyro_scale + dx[S.S_G] * (1.0 + cal.gyro_scale),
     )
-    return solutions, new_cal, P, tuple(statuses), open_events, cusum, clear_streak
+    return solutions, new_cal, P, tuple(statuses), open_events, cusum, clear_streak, signature
 
 
 def _flagged(st: UpdateStatus, *, rejected: bool, fused: bool, deweighted: bool) -> UpdateStatus:
@@ -2346,8 +2419,11 @@ def _heading_update(
     heading_delay_s: float,
     consider: NDArray[np.bool_] | None,
     watch: plausibility.PlausibilityState | None = None,
-) -> tuple[Array, Array, UpdateStatus, OpenEvents, CusumState, int, list[ChangeEvent]]:
-    """Eq. 11 with change detection (gate, CUSUM, de-weighting of the encoders).
+) -> tuple[
+    Array, Array, UpdateStatus, OpenEvents, CusumState, int, list[ChangeEvent], tuple[Array, Array]
+]:
+    """Eq. 11 with change detection (gate, CUSUM, de-weighting of the encoders); the last
+    of what it returns is the (P, R) the fused update started from.
 
     A failed gate or a CUSUM alarm is blamed on the wheels (a bump or a slip moves one
     wheel's count) unless the lateral accelerometer's vote names the gyro
@@ -2401,11 +2477,11 @@ def _heading_update(
             cusum = CusumState()
         P = P.copy()
         P[S.B_G, S.B_G] += moved * moved
-        x, P, st2 = kalman.update(
+        x, P_new, st2 = kalman.update(
             x, P, z, H, R, source="odometry_gyro_heading", t_ns=t_ns, consider=consider
         )
         st = _flagged(st, rejected=rejected, fused=st2.fused, deweighted=False)
-        return x, P, st, open_events, cusum, 0, events
+        return x, P_new, st, open_events, cusum, 0, events, (P, R)
     if rejected and wheels_ok:
         side = "right wheel ahead or left behind" if nu > 0 else "left ahead or right behind"
         open_events, ev = open_events.open(
@@ -2436,11 +2512,13 @@ def _heading_update(
         # barely-failing innovation is treated almost like a barely-passing one
         gate = kalman.chi2_quantile(params.gate_probability, 1)
         P[S.TH_E, S.TH_E] += max(0.0, nu * nu / gate - st.innovation_variance[0])
+        fused_from = (P, R)
         x, P, _ = kalman.update(
             x, P, z, H, R, source="odometry_gyro_heading", t_ns=t_ns, consider=consider
         )
         st = _flagged(st, rejected=rejected, fused=True, deweighted=True)
     else:
+        fused_from = (P, R)
         x, P = gated_x, gated_P
         clear_streak += 1
         if clear_streak >= params.event_clear_updates:
@@ -2451,7 +2529,7 @@ def _heading_update(
                         events.append(ev)
         if deweighted:
             st = _flagged(st, rejected=rejected, fused=st.fused, deweighted=True)
-    return x, P, st, open_events, cusum, clear_streak, events
+    return x, P, st, open_events, cusum, clear_streak, events, fused_from
 
 
 def _fused_pose(state: FilterState, params: ErrorModelParams) -> Pose2D:

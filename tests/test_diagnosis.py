@@ -389,3 +389,40 @@ def test_the_bias_step_oracle_sees_noise_grow_with_the_window(
     assert ceiling["bench_draws"]["runs"] == 3
     draws = ceiling["bench_draws"]
     assert math.isclose(draws["recall"], draws["expected_detected"] / 3)
+
+
+@pytest.mark.parametrize("rows", [1, 2])
+def test_the_turn_signature_goes_through_an_update_as_the_filter_state_does(rows: int) -> None:
+    # (I - K H) sigma is what kalman.update makes of a state sigma with z = 0, consider
+    # rows and all
+    from fusion import kalman
+    from fusion.error_model import _through_update
+    from fusion.models import StateIndex as S
+
+    rng = np.random.default_rng(rows)
+    A = rng.standard_normal((S.SIZE, S.SIZE))
+    P = A @ A.T + np.eye(S.SIZE)
+    H = rng.standard_normal((rows, S.SIZE))
+    R = np.diag(rng.uniform(0.5, 2.0, rows))
+    consider = np.zeros(S.SIZE, dtype=bool)
+    consider[[S.TH_G, S.B_G]] = True
+    sigma = rng.standard_normal(S.SIZE)
+    expected, _P, _status = kalman.update(sigma, P, np.zeros(rows), H, R, consider=consider)
+    got = _through_update(sigma, P, H, consider, R)
+    np.testing.assert_allclose(got, expected, rtol=1e-12, atol=1e-12)
+    assert got[S.TH_G] == sigma[S.TH_G] and got[S.B_G] == sigma[S.B_G]
+
+
+def test_a_bias_step_in_a_turn_is_caught_and_the_straight_after_a_turn_raises_nothing() -> None:
+    # bench.diagnosis's draw 7: +1.13 deg/s at 17.8 s in the -8 deg turn, never caught
+    # while a turn's offset was modelled as c v a_y T and the learnt scale's prior held
+    # it 3x above the data's. The clean draws raised a sustained_wheel_slip 13.6-15.1 s
+    # into the drive with the lighter prior alone: the straight after the first turn,
+    # where the filter gives back the turn's slip it put into the wheel scales (the
+    # signature of the turn models that)
+    case = _bench_draw("gyro_bias_step", 7)
+    first = case["first_alarm"]
+    assert first is not None and case["latency_s"] <= 2.0  # (measured 1.35 s)
+    assert (first["cause"], first["component"]) == ("gyro_bias_change", "gyro"), first["text"]
+    for run in (4, 5, 7, 17):
+        assert _bench_draw("clean", run)["alarms"] == [], run
