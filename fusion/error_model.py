@@ -66,6 +66,7 @@ from fusion.change_detection import (
     OpenEvents,
     alarm_step,
     cusum_step,
+    offset_gain,
     step_or_ramp,
 )
 from fusion.errors import InvalidInputError
@@ -512,9 +513,13 @@ class AlarmEvidence(NamedTuple):
     previous_along_m: float = math.nan  # the previous period's along_m, if it had every tick
     previous_along_ticks: int = 0
     recent_innovations: tuple[float, ...] = ()  # Eq. 11's last SHAPE_UPDATES in motion, rad
-    recent_votes: tuple[tuple[int, float, float], ...] = ()  # the same periods' vote sums,
-    # with the accelerometer's learnt lateral bias taken out (see _baseline_vote)
+    recent_votes: tuple[tuple[int, float, float], ...] = ()  # the same periods' ticks and
+    # compensated vote sums, the accelerometer's learnt lateral bias and the wheels' learnt
+    # load transfer taken out (see _baseline_vote)
     vote_inv_speed: float = 0.0  # sum of 1 / v over the vote's ticks, s/m
+    vote_gyro_cal_rps: float = 0.0  # sum of (gyro / (1 + s_g) - a_y / v), rad/s
+    vote_wheels_cal_rps: float = 0.0  # sum of (compensated wheels' turn rate - a_y / v)
+    vote_transfer: float = 0.0  # sum of v^2 omega (the load-transfer input), m^2/s^3
 
     def next_period(self, excursion: bool) -> AlarmEvidence:
         """The run counters only (a new update period), and the excursion's sums while
@@ -1285,6 +1290,9 @@ def step(
         v_a_mid,
         watch,
         state.plausibility,
+        cal.gyro_scale,
+        speed,
+        yaw_rate,
     )
     heading_noise_scale = state.heading_noise_scale
     turn_noise_scale = state.turn_noise_scale
@@ -1346,16 +1354,24 @@ def step(
                     if learn
                     else ()
                 )
-                # (gyro - a_y / v) and (wheels - a_y / v) with a_y less its learnt bias:
-                # a bias over v changes with the speed, the level before a change must not
+                # (gyro - a_y / v) and (wheels - a_y / v) with a_y less its learnt bias
+                # (a bias over v changes with the speed, the level before a change must
+                # not), the sensors compensated as the filter compensates them, and the
+                # wheels less the turn's load transfer c v^2 omega, c as Eq. 11's alarm
+                # learnt it (its turn signature's factor): see _baseline_vote
                 unbias = cal.accel_bias_y_mps2 * evidence.vote_inv_speed
+                transfer = offset_gain(
+                    heading_alarm, params.alarm_memory_updates, BOUND_PRIOR_UPDATES
+                )
                 votes = (
                     (
                         *evidence.recent_votes,
                         (
                             evidence.vote_ticks,
-                            evidence.vote_gyro_rps + unbias,
-                            evidence.vote_wheels_rps + unbias,
+                            evidence.vote_gyro_cal_rps + unbias,
+                            evidence.vote_wheels_cal_rps
+                            + unbias
+                            - transfer * evidence.vote_transfer,
                         ),
                     )[-SHAPE_UPDATES:]
                     if learn
@@ -1639,9 +1655,13 @@ def _alarm_evidence(
     v_a_mid: float,
     watch: plausibility.PlausibilityState,
     previous: plausibility.PlausibilityState,
+    gyro_scale: float,
+    speed: float,
+    yaw_rate: float,
 ) -> AlarmEvidence:
     """One tick's evidence for :func:`_heading_alarm` (raw values where the plausibility
-    monitor's averages are raw, so that they compare)."""
+    monitor's averages are raw, so that they compare; compensated ones, with the load
+    transfer's input, for :func:`_baseline_vote`)."""
     dt = frame.dt_s
     resolution = params.wheel_resolution_m
     travel_left, travel_right = ev.travel_left_m, ev.travel_right_m
@@ -1668,6 +1688,11 @@ def _alarm_evidence(
             step, step_sign = change, math.copysign(1.0, signed)
     vote_ticks, vote_gyro, vote_wheels = ev.vote_ticks, ev.vote_gyro_rps, ev.vote_wheels_rps
     vote_inv_speed = ev.vote_inv_speed
+    vote_gyro_cal, vote_wheels_cal, vote_transfer = (
+        ev.vote_gyro_cal_rps,
+        ev.vote_wheels_cal_rps,
+        ev.vote_transfer,
+    )
     excursion = (ev.excursion_ticks, ev.excursion_gyro_rps, ev.excursion_wheels_rps)
     speed_lp = watch.speed_lp_mps
     if (
@@ -1688,6 +1713,9 @@ def _alarm_evidence(
         vote_wheels += wh
         excursion = (excursion[0] + 1, excursion[1] + g, excursion[2] + wh)
         vote_inv_speed += 1.0 / speed_lp
+        vote_gyro_cal += frame.yaw_rate_rps / (1.0 + gyro_scale) - accel_rate
+        vote_wheels_cal += (d_right - d_left) / (track * dt) - accel_rate
+        vote_transfer += speed * speed * yaw_rate
     return AlarmEvidence(
         travel_left,
         travel_right,
@@ -1710,6 +1738,9 @@ def _alarm_evidence(
         ev.recent_innovations,
         ev.recent_votes,
         vote_inv_speed,
+        vote_gyro_cal,
+        vote_wheels_cal,
+        vote_transfer,
     )
 
 
@@ -1792,7 +1823,20 @@ def _baseline_vote(
     when its hypothesis beats both others by 2 ln LR > ``_BASELINE_VOTE_STRONG`` and its
     move explains Eq. 11's innovation nu = theta_e - theta_g (a gyro that turns faster
     lowers it, wheels that do raise it). None when the windows hold too few steady
-    ticks."""
+    ticks.
+
+    The witnesses compared are the sensors as the filter uses them, not raw: the gyro
+    through its learnt scale, the wheels through their learnt scales and track, less the
+    turn's load transfer c v^2 omega with the factor c that Eq. 11's alarm learnt for its
+    turn signature (:func:`_turn_signature`; 0 until it is significant). A raw witness's
+    normal level moves with the turn rate (the virtual robot: raw gyro - wheels +0.35
+    deg/s in a straight, -1.4 deg/s in its -30 deg/s turn: a 1.3 % track error and the
+    load transfer), so a change that began near a turn's entry or end compared levels
+    across it and blamed the wheels for a gyro bias step. Compensated, the difference
+    holds within ~0.3 deg/s from the turn to the straight after it on 7 of 8 clean draws,
+    and bench.diagnosis' bias steps are named right 29/40 (26/40 raw), the tyres 36/40
+    either way. Only the baseline vote uses them: the period and monitor votes compare
+    a window against the plausibility monitor's raw 20 s averages."""
     votes = evidence.recent_votes
     run = max(1, run_updates)
     after, before = votes[-run:], votes[-run - _BASELINE_VOTE_UPDATES : -run]

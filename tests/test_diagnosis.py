@@ -310,6 +310,16 @@ def test_a_bias_step_after_a_turn_is_named_by_the_gyro_moving_against_the_accele
     assert "2 ln LR gyro:wheels +" in first["text"]
 
 
+def test_a_bias_step_just_after_a_turn_is_named_against_the_compensated_wheels() -> None:
+    # bench.diagnosis's draw 16 (+0.73 deg/s at 22.6 s, 0.6 s after the right turn's
+    # end): the raw wheels' level against a_y / v moves with the turn rate (track error,
+    # load transfer), and compared raw across the turn's end the vote blamed a wheel
+    case = _bench_draw("gyro_bias_step", 16)
+    first = case["first_alarm"]
+    assert first is not None and case["latency_s"] <= 5.0  # (measured 1.48 s)
+    assert (first["cause"], first["component"]) == ("gyro_bias_change", "gyro"), first["text"]
+
+
 def _votes(
     gyro_rps: float, wheels_rps: float, *, updates: int = 30, run: int = 10, odd: int = 0
 ) -> Any:
