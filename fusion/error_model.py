@@ -503,9 +503,6 @@ class AlarmEvidence(NamedTuple):
     right_still_ticks: int = 0
     gyro_frozen_ticks: int = 0  # ticks in a row the gyro value did not move
     last_yaw_rate: float = math.nan  # the last valid frame's (prefiltered) yaw rate, rad/s
-    excursion_ticks: int = 0  # the vote's sums since the alarm CUSUM left zero
-    excursion_gyro_rps: float = 0.0
-    excursion_wheels_rps: float = 0.0
     gyro_step_rps: float = 0.0  # the largest one-tick change of the gyro value this period
     gyro_step_sign: float = 0.0  # its sign
     previous_gyro_step_rps: float = 0.0  # ... and the previous period's, with its sign
@@ -520,10 +517,11 @@ class AlarmEvidence(NamedTuple):
     vote_gyro_cal_rps: float = 0.0  # sum of (gyro / (1 + s_g) - a_y / v), rad/s
     vote_wheels_cal_rps: float = 0.0  # sum of (compensated wheels' turn rate - a_y / v)
     vote_transfer: float = 0.0  # sum of v^2 omega (the load-transfer input), m^2/s^3
+    slow_votes: tuple[float, float] = (math.nan, math.nan)  # recent_votes' per-tick means,
+    # averaged over plausibility.VOTE_SLOW_TAU_S (see _excursion_vote)
 
-    def next_period(self, excursion: bool) -> AlarmEvidence:
-        """The run counters only (a new update period), and the excursion's sums while
-        the CUSUM is above zero (``excursion``)."""
+    def next_period(self) -> AlarmEvidence:
+        """The run counters and the recent periods only (a new update period)."""
         return AlarmEvidence(
             left_still_ticks=self.left_still_ticks,
             right_still_ticks=self.right_still_ticks,
@@ -533,11 +531,9 @@ class AlarmEvidence(NamedTuple):
             previous_gyro_step_sign=self.gyro_step_sign,
             previous_along_m=self.along_m,
             previous_along_ticks=self.along_ticks,
-            excursion_ticks=self.excursion_ticks if excursion else 0,
-            excursion_gyro_rps=self.excursion_gyro_rps if excursion else 0.0,
-            excursion_wheels_rps=self.excursion_wheels_rps if excursion else 0.0,
             recent_innovations=self.recent_innovations,
             recent_votes=self.recent_votes,
+            slow_votes=self.slow_votes,
         )
 
 
@@ -1377,7 +1373,21 @@ def step(
                     if learn
                     else ()
                 )
-                evidence = evidence._replace(recent_innovations=recent, recent_votes=votes)
+                slow_votes = evidence.slow_votes
+                if learn and evidence.vote_ticks > 0:
+                    ticks, gyro_sum, wheels_sum = votes[-1]
+                    gyro_mean, wheels_mean = gyro_sum / ticks, wheels_sum / ticks
+                    if math.isnan(slow_votes[0]):
+                        slow_votes = (gyro_mean, wheels_mean)
+                    else:
+                        w = consts.period_ticks * dt / plausibility.VOTE_SLOW_TAU_S
+                        slow_votes = (
+                            slow_votes[0] + w * (gyro_mean - slow_votes[0]),
+                            slow_votes[1] + w * (wheels_mean - slow_votes[1]),
+                        )
+                evidence = evidence._replace(
+                    recent_innovations=recent, recent_votes=votes, slow_votes=slow_votes
+                )
                 open_events, heading_alarm, alarm_clear = _heading_alarm(
                     consts,
                     st,
@@ -1396,8 +1406,7 @@ def step(
                 open_events, rest_alarm, rest_alarm_clear = _rest_gyro_alarm(
                     consts, st, at_rest, rest_alarm, rest_alarm_clear, open_events, events
                 )
-        climbing = heading_alarm.positive > 0.0 or heading_alarm.negative > 0.0
-        evidence = evidence.next_period(climbing)
+        evidence = evidence.next_period()
         if fuse_rest:
             rest = _NO_REST
         if (
@@ -1693,7 +1702,6 @@ def _alarm_evidence(
         ev.vote_wheels_cal_rps,
         ev.vote_transfer,
     )
-    excursion = (ev.excursion_ticks, ev.excursion_gyro_rps, ev.excursion_wheels_rps)
     speed_lp = watch.speed_lp_mps
     if (
         wheels_ok
@@ -1711,7 +1719,6 @@ def _alarm_evidence(
         vote_ticks += 1
         vote_gyro += g
         vote_wheels += wh
-        excursion = (excursion[0] + 1, excursion[1] + g, excursion[2] + wh)
         vote_inv_speed += 1.0 / speed_lp
         vote_gyro_cal += frame.yaw_rate_rps / (1.0 + gyro_scale) - accel_rate
         vote_wheels_cal += (d_right - d_left) / (track * dt) - accel_rate
@@ -1728,7 +1735,6 @@ def _alarm_evidence(
         right_still,
         frozen,
         frame.yaw_rate_rps if gyro_ok else ev.last_yaw_rate,
-        *excursion,
         step,
         step_sign,
         ev.previous_gyro_step_rps,
@@ -1748,35 +1754,69 @@ def _period_vote(
     evidence: AlarmEvidence,
     watch: plausibility.PlausibilityState | None,
     period_ticks: int,
-    excursion: bool = False,
 ) -> tuple[str | None, float, str]:
-    """Which of the gyro and the wheels moved this period (``excursion``: since the alarm
-    CUSUM left zero) against the lateral accelerometer's a_y / v (the window's mean less
-    the monitor's 20 s average, in which the sensors' constant biases cancel): ("gyro" |
-    "wheels" | None, how far it moved in rad/s, the evidence in words). The bound is
-    ``_PERIOD_VOTE_MIN_RPS`` for one period, shrinking as 1 / sqrt(periods) over a longer
-    window, to the monitor's own ``VOTE_MIN_RPS``."""
-    if excursion:
-        n, sum_gyro, sum_wheels = (
-            evidence.excursion_ticks,
-            evidence.excursion_gyro_rps,
-            evidence.excursion_wheels_rps,
-        )
-    else:
-        n, sum_gyro, sum_wheels = (
-            evidence.vote_ticks,
-            evidence.vote_gyro_rps,
-            evidence.vote_wheels_rps,
-        )
+    """Which of the gyro and the wheels moved this period against the lateral
+    accelerometer's a_y / v (the period's raw mean less the monitor's raw 20 s average,
+    in which the sensors' constant biases cancel): ("gyro" | "wheels" | None, how far it
+    moved in rad/s, the evidence in words); see :func:`_moved_alone`."""
+    n = evidence.vote_ticks
     if (
         watch is None
         or watch.vote_motion_s < plausibility.VOTE_READY_S
         or n < max(1, period_ticks // 2)
     ):
         return None, 0.0, ""
-    moved_gyro = sum_gyro / n - watch.gyro_vote_slow_rps
-    moved_wheels = sum_wheels / n - watch.wheels_vote_slow_rps
-    window = f"its last {n} ticks of steady motion" if excursion else "this period"
+    moved_gyro = evidence.vote_gyro_rps / n - watch.gyro_vote_slow_rps
+    moved_wheels = evidence.vote_wheels_rps / n - watch.wheels_vote_slow_rps
+    return _moved_alone(moved_gyro, moved_wheels, n, period_ticks, "this period")
+
+
+def _excursion_vote(
+    evidence: AlarmEvidence,
+    watch: plausibility.PlausibilityState | None,
+    period_ticks: int,
+    run_updates: int,
+    nu: float,
+) -> tuple[str | None, float, str]:
+    """The same as :func:`_period_vote` for a sustained change, over the updates since it
+    began (Page's estimate: the firing CUSUM's last zero, ``run_updates`` ago), on the
+    compensated witnesses of :func:`_baseline_vote` against their own 20 s average
+    (``AlarmEvidence.slow_votes``), and only with a move that explains Eq. 11's
+    innovation nu (as the baseline vote). It is asked when the baseline vote abstains: too
+    few steady periods just before the change (a turn's entry or end), or no strong
+    evidence. Raw, against the monitor's raw 20 s average, it compared a window in a turn
+    with a level from mostly straight driving, and that difference moves with the turn
+    rate (track error, load transfer; see :func:`_baseline_vote`). bench.diagnosis, 40
+    runs: bias steps named right 29 -> 30, the tyres 36 -> 37 (three draws where the raw
+    vote named the wrong sensor now abstain, and the monitor's 1 s vote or the default
+    names the right one; one tyre draw goes the other way)."""
+    votes = evidence.recent_votes[-max(1, run_updates) :]
+    n = sum(v[0] for v in votes)
+    slow_gyro, slow_wheels = evidence.slow_votes
+    if (
+        watch is None
+        or watch.vote_motion_s < plausibility.VOTE_READY_S
+        or n < max(1, period_ticks // 2)
+        or math.isnan(slow_gyro)
+    ):
+        return None, 0.0, ""
+    moved_gyro = sum(v[1] for v in votes) / n - slow_gyro
+    moved_wheels = sum(v[2] for v in votes) / n - slow_wheels
+    window = f"its last {n} ticks of steady motion (compensated)"
+    culprit, moved, words = _moved_alone(moved_gyro, moved_wheels, n, period_ticks, window)
+    # (as the baseline vote: a move that does not explain the innovation's sign is none)
+    if (culprit == "gyro" and moved * nu >= 0.0) or (culprit == "wheels" and moved * nu <= 0.0):
+        return None, 0.0, words
+    return culprit, moved, words
+
+
+def _moved_alone(
+    moved_gyro: float, moved_wheels: float, n: int, period_ticks: int, window: str
+) -> tuple[str | None, float, str]:
+    """The verdict of a window's moves against a_y / v (rad/s, over ``n`` steady ticks):
+    the sensor that moved beyond the bound and twice as far as the other. The bound is
+    ``_PERIOD_VOTE_MIN_RPS`` for one period, shrinking as 1 / sqrt(periods) over a longer
+    window, to the monitor's own ``VOTE_MIN_RPS``."""
     words = (
         f"against the lateral accelerometer's a_y/v over {window} the gyro moved "
         f"{math.degrees(moved_gyro):+.2f} deg/s, the wheels {math.degrees(moved_wheels):+.2f} deg/s"
@@ -1972,8 +2012,9 @@ def _heading_alarm(
     ``SHAPE_BEFORE_UPDATES`` updates before the change began (Page's estimate: the firing
     CUSUM's last zero) *stepped* and stayed, with strong
     evidence (:func:`fusion.change_detection.step_or_ramp`, BIC > ``_SHAPE_STRONG_BIC``),
-    the gyro; the sensor that this period's vote against the lateral accelerometer names
-    (:func:`_period_vote`), then, for a sustained change, the monitor's 1 s vote
+    the gyro; the sensor that the vote against the lateral accelerometer names, over this
+    period (:func:`_period_vote`) or, for a sustained change, since it began
+    (:func:`_excursion_vote`), then, for a sustained change, the monitor's 1 s vote
     (:func:`fusion.plausibility.heading_drift_culprit`): the gyro is a
     ``gyro_bias_change`` (its text says when the gyro's value has not moved for
     ``_FROZEN_TICKS`` ticks: frozen, or dead), unless the change is strongly a *ramp*
@@ -2082,8 +2123,8 @@ def _heading_alarm(
         vote, moved, vote_words = _baseline_vote(evidence, verdict.cusum_run, nu)
         parity = vote
         if vote is None:
-            vote, moved, vote_words = _period_vote(
-                evidence, watch, consts.period_ticks, excursion=True
+            vote, moved, vote_words = _excursion_vote(
+                evidence, watch, consts.period_ticks, verdict.cusum_run, nu
             )
         if vote is None and watch is not None:
             vote, moved, vote_words = plausibility.heading_drift_culprit(watch)

@@ -320,6 +320,24 @@ def test_a_bias_step_just_after_a_turn_is_named_against_the_compensated_wheels()
     assert (first["cause"], first["component"]) == ("gyro_bias_change", "gyro"), first["text"]
 
 
+@pytest.mark.parametrize(
+    ("kind", "run", "component"),
+    [("gyro_bias_step", 25, "gyro"), ("tyre_deflation", 22, "left_wheel")],
+)
+def test_a_change_at_a_turns_entry_is_not_named_against_a_raw_20_s_level(
+    kind: str, run: int, component: str
+) -> None:
+    # bench.diagnosis's draws: +1.03 deg/s at 16.48 s and a left tyre losing 2.6 % from
+    # 16.49 s, both just after the right turn's entry. The baseline vote abstains, and
+    # the raw vote since the change began, against the raw 20 s average of mostly
+    # straight driving, named the other sensor; the compensated one abstains too
+    case = _bench_draw(kind, run)
+    first = case["first_alarm"]
+    assert first is not None and case["latency_s"] <= 5.0  # (measured 1.01 s and 1.60 s)
+    assert first["component"] == component, first["text"]
+    assert "ticks of steady motion the gyro moved" not in first["text"]
+
+
 def _votes(
     gyro_rps: float, wheels_rps: float, *, updates: int = 30, run: int = 10, odd: int = 0
 ) -> Any:
