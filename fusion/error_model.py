@@ -1788,8 +1788,10 @@ def _excursion_vote(
     with a level from mostly straight driving, and that difference moves with the turn
     rate (track error, load transfer; see :func:`_baseline_vote`). bench.diagnosis, 40
     runs: bias steps named right 29 -> 30, the tyres 36 -> 37 (three draws where the raw
-    vote named the wrong sensor now abstain, and the monitor's 1 s vote or the default
-    names the right one; one tyre draw goes the other way)."""
+    vote named the wrong sensor now abstain, and a later vote or the default names the
+    right one; one tyre draw goes the other way). With the sign check on the monitor's
+    vote too (:func:`_explains`): the bias steps 29, the tyres 38 (a bias draw that the
+    monitor had named the gyro with a move of the wrong sign goes to the default)."""
     votes = evidence.recent_votes[-max(1, run_updates) :]
     n = sum(v[0] for v in votes)
     slow_gyro, slow_wheels = evidence.slow_votes
@@ -1804,10 +1806,20 @@ def _excursion_vote(
     moved_wheels = sum(v[2] for v in votes) / n - slow_wheels
     window = f"its last {n} ticks of steady motion (compensated)"
     culprit, moved, words = _moved_alone(moved_gyro, moved_wheels, n, period_ticks, window)
-    # (as the baseline vote: a move that does not explain the innovation's sign is none)
-    if (culprit == "gyro" and moved * nu >= 0.0) or (culprit == "wheels" and moved * nu <= 0.0):
+    if not _explains(culprit, moved, nu):
         return None, 0.0, words
     return culprit, moved, words
+
+
+def _explains(culprit: str | None, moved: float, nu: float) -> bool:
+    """Whether a vote's move (rad/s) explains Eq. 11's innovation nu = theta_e - theta_g:
+    a gyro that turns faster lowers it, wheels that do raise it. A vote for a sensor
+    whose move has the other sign is no evidence against it (no vote is: True)."""
+    if culprit == "gyro":
+        return moved * nu < 0.0
+    if culprit == "wheels":
+        return moved * nu > 0.0
+    return True
 
 
 def _moved_alone(
@@ -1917,9 +1929,9 @@ def _baseline_vote(
         f"{math.degrees(moved[1]):+.2f} deg/s (z {z[1]:+.1f}): 2 ln LR gyro:wheels {llr:+.1f}"
     )
     strong = _BASELINE_VOTE_STRONG
-    if llr > strong and accel_fit - z[1] ** 2 > strong and moved[0] * nu < 0.0:
+    if llr > strong and accel_fit - z[1] ** 2 > strong and _explains("gyro", moved[0], nu):
         return "gyro", moved[0], words
-    if -llr > strong and accel_fit - z[0] ** 2 > strong and moved[1] * nu > 0.0:
+    if -llr > strong and accel_fit - z[0] ** 2 > strong and _explains("wheels", moved[1], nu):
         return "wheels", moved[1], words
     return None, 0.0, words
 
@@ -2015,7 +2027,9 @@ def _heading_alarm(
     the gyro; the sensor that the vote against the lateral accelerometer names, over this
     period (:func:`_period_vote`) or, for a sustained change, since it began
     (:func:`_excursion_vote`), then, for a sustained change, the monitor's 1 s vote
-    (:func:`fusion.plausibility.heading_drift_culprit`): the gyro is a
+    (:func:`fusion.plausibility.heading_drift_culprit`; for a sustained change every vote
+    counts only with a move that explains the innovation's sign, :func:`_explains`): the
+    gyro is a
     ``gyro_bias_change`` (its text says when the gyro's value has not moved for
     ``_FROZEN_TICKS`` ticks: frozen, or dead), unless the change is strongly a *ramp*
     that grows (a discrepancy the filter is absorbing shrinks instead);
@@ -2128,6 +2142,8 @@ def _heading_alarm(
             )
         if vote is None and watch is not None:
             vote, moved, vote_words = plausibility.heading_drift_culprit(watch)
+            if not _explains(vote, moved, nu):
+                vote, moved = None, 0.0
     else:
         vote, moved, vote_words = _period_vote(evidence, watch, consts.period_ticks)
     # a sustained change's shape: a step or a ramp (None when the update's NIS alone

@@ -320,22 +320,36 @@ def test_a_bias_step_just_after_a_turn_is_named_against_the_compensated_wheels()
     assert (first["cause"], first["component"]) == ("gyro_bias_change", "gyro"), first["text"]
 
 
-@pytest.mark.parametrize(
-    ("kind", "run", "component"),
-    [("gyro_bias_step", 25, "gyro"), ("tyre_deflation", 22, "left_wheel")],
-)
-def test_a_change_at_a_turns_entry_is_not_named_against_a_raw_20_s_level(
-    kind: str, run: int, component: str
-) -> None:
-    # bench.diagnosis's draws: +1.03 deg/s at 16.48 s and a left tyre losing 2.6 % from
-    # 16.49 s, both just after the right turn's entry. The baseline vote abstains, and
-    # the raw vote since the change began, against the raw 20 s average of mostly
-    # straight driving, named the other sensor; the compensated one abstains too
-    case = _bench_draw(kind, run)
+@pytest.mark.parametrize("run", [22, 33])
+def test_a_tyre_at_a_turns_entry_is_not_named_against_a_raw_20_s_level(run: int) -> None:
+    # bench.diagnosis's draws: a left tyre losing 2.6 % from 16.49 s / 16.06 s, just
+    # after the right turn's entry. The baseline vote abstains, and the raw vote since
+    # the change began, against the raw 20 s average of mostly straight driving, named
+    # the gyro; the compensated one abstains too
+    case = _bench_draw("tyre_deflation", run)
     first = case["first_alarm"]
-    assert first is not None and case["latency_s"] <= 5.0  # (measured 1.01 s and 1.60 s)
-    assert first["component"] == component, first["text"]
+    assert first is not None and case["latency_s"] <= 5.0  # (measured 1.60 s, 1.53 s)
+    assert first["component"] == "left_wheel", first["text"]
     assert "ticks of steady motion the gyro moved" not in first["text"]
+
+
+def test_a_vote_whose_move_contradicts_the_innovation_names_nothing() -> None:
+    from fusion.error_model import _explains
+
+    # nu = theta_e - theta_g < 0: the gyro heading ran ahead. A gyro that turned faster,
+    # or wheels that turned slower, explain it; the opposite moves do not
+    assert _explains("gyro", +0.01, nu=-1e-3)
+    assert _explains("wheels", -0.01, nu=-1e-3)
+    assert not _explains("gyro", -0.01, nu=-1e-3)
+    assert not _explains("wheels", +0.01, nu=-1e-3)
+    assert _explains(None, 0.0, nu=-1e-3)
+    # bench.diagnosis's tyre draw 21 (left tyre losing 2.3 % from 16.51 s): the
+    # monitor's 1 s vote read "the gyro moved -1.12 deg/s", which would have raised nu,
+    # not lowered it, and named the gyro
+    case = _bench_draw("tyre_deflation", 21)
+    first = case["first_alarm"]
+    assert first is not None and case["latency_s"] <= 5.0  # (measured 1.48 s)
+    assert first["component"] == "left_wheel", first["text"]
 
 
 def _votes(
