@@ -1887,8 +1887,9 @@ def _baseline_vote(
     across it and blamed the wheels for a gyro bias step. Compensated, the difference
     holds within ~0.3 deg/s from the turn to the straight after it on 7 of 8 clean draws,
     and bench.diagnosis' bias steps are named right 29/40 (26/40 raw), the tyres 36/40
-    either way. Only the baseline vote uses them: the period and monitor votes compare
-    a window against the plausibility monitor's raw 20 s averages."""
+    either way. The vote since the change began (:func:`_excursion_vote`) uses them too;
+    this period's vote and the monitor's compare raw values against the plausibility
+    monitor's raw 20 s averages."""
     votes = evidence.recent_votes
     run = max(1, run_updates)
     after, before = votes[-run:], votes[-run - _BASELINE_VOTE_UPDATES : -run]
