@@ -1760,11 +1760,7 @@ def _period_vote(
     in which the sensors' constant biases cancel): ("gyro" | "wheels" | None, how far it
     moved in rad/s, the evidence in words); see :func:`_moved_alone`."""
     n = evidence.vote_ticks
-    if (
-        watch is None
-        or watch.vote_motion_s < plausibility.VOTE_READY_S
-        or n < max(1, period_ticks // 2)
-    ):
+    if watch is None or not _vote_ready(watch, n, period_ticks):
         return None, 0.0, ""
     moved_gyro = evidence.vote_gyro_rps / n - watch.gyro_vote_slow_rps
     moved_wheels = evidence.vote_wheels_rps / n - watch.wheels_vote_slow_rps
@@ -1795,12 +1791,7 @@ def _excursion_vote(
     votes = evidence.recent_votes[-max(1, run_updates) :]
     n = sum(v[0] for v in votes)
     slow_gyro, slow_wheels = evidence.slow_votes
-    if (
-        watch is None
-        or watch.vote_motion_s < plausibility.VOTE_READY_S
-        or n < max(1, period_ticks // 2)
-        or math.isnan(slow_gyro)
-    ):
+    if watch is None or not _vote_ready(watch, n, period_ticks) or math.isnan(slow_gyro):
         return None, 0.0, ""
     moved_gyro = sum(v[1] for v in votes) / n - slow_gyro
     moved_wheels = sum(v[2] for v in votes) / n - slow_wheels
@@ -1809,6 +1800,12 @@ def _excursion_vote(
     if not _explains(culprit, moved, nu):
         return None, 0.0, words
     return culprit, moved, words
+
+
+def _vote_ready(watch: plausibility.PlausibilityState, n: int, period_ticks: int) -> bool:
+    """Whether a vote over ``n`` steady ticks may speak: the monitor has seen
+    ``VOTE_READY_S`` of motion, and the window holds at least half a period's ticks."""
+    return watch.vote_motion_s >= plausibility.VOTE_READY_S and n >= max(1, period_ticks // 2)
 
 
 def _explains(culprit: str | None, moved: float, nu: float) -> bool:
