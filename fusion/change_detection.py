@@ -329,6 +329,23 @@ def offset_gain(
     return gain if abs(gain) > OFFSET_SIGNIFICANCE * se else 0.0
 
 
+def applied_offset_gain(
+    stats: AlarmStatistics,
+    *,
+    arm_updates: int,
+    memory_updates: int,
+    prior_updates: float = SENSOR_PRIOR_UPDATES,
+) -> float:
+    """The offset factor c as :func:`alarm_step` takes it off: :func:`offset_gain` once the
+    tests are armed, 0 before (a fit from the first turns of a drive is the warm-up's, as
+    the scale is). A caller that uses the same c elsewhere (the naming votes of
+    ``fusion.error_model``) calls this with :func:`alarm_step`'s own arguments, so that
+    the two never differ."""
+    if stats.updates < arm_updates:
+        return 0.0
+    return offset_gain(stats, memory_updates, prior_updates)
+
+
 def alarm_step(
     stats: AlarmStatistics,
     nis: float,
@@ -363,10 +380,18 @@ def alarm_step(
     and the same pause while a CUSUM climbs as the scale), applied once it is significant
     (:func:`offset_gain`)."""
     threshold = alarm_threshold(stats, alpha)
-    # the offset once the tests are armed (a fit from the first turns of a drive is the
-    # warm-up's, as the scale is); none to take off where the regressor is 0 (straights)
-    armed_offset = regressor != 0.0 and stats.updates >= arm_updates
-    gain = offset_gain(stats, memory_updates, prior_updates) if armed_offset else 0.0
+    # the offset once the tests are armed; none to take off where the regressor is 0
+    # (straights)
+    gain = (
+        applied_offset_gain(
+            stats,
+            arm_updates=arm_updates,
+            memory_updates=memory_updates,
+            prior_updates=prior_updates,
+        )
+        if regressor != 0.0
+        else 0.0
+    )
     if gain != 0.0:
         innovation -= gain * regressor
         nis = innovation * innovation / innovation_variance

@@ -49,7 +49,7 @@ from __future__ import annotations
 
 import math
 from collections import deque
-from typing import Any, NamedTuple
+from typing import Any, NamedTuple, TypedDict
 
 import numpy as np
 from numpy.typing import NDArray
@@ -65,8 +65,8 @@ from fusion.change_detection import (
     CusumState,
     OpenEvents,
     alarm_step,
+    applied_offset_gain,
     cusum_step,
-    offset_gain,
     step_or_ramp,
 )
 from fusion.errors import InvalidInputError
@@ -1356,9 +1356,7 @@ def step(
                 # wheels less the turn's load transfer c v^2 omega, c as Eq. 11's alarm
                 # learnt it (its turn signature's factor): see _baseline_vote
                 unbias = cal.accel_bias_y_mps2 * evidence.vote_inv_speed
-                transfer = offset_gain(
-                    heading_alarm, params.alarm_memory_updates, BOUND_PRIOR_UPDATES
-                )
+                transfer = applied_offset_gain(heading_alarm, **_heading_alarm_settings(params))
                 votes = (
                     (
                         *evidence.recent_votes,
@@ -1995,6 +1993,25 @@ def _learnt_variance(variance: float, value: float, n: float) -> float:
     return square if not math.isfinite(variance) else variance + (square - variance) / n
 
 
+class _AlarmSettings(TypedDict):
+    arm_updates: int
+    memory_updates: int
+    prior_updates: float
+
+
+def _heading_alarm_settings(params: ErrorModelParams) -> _AlarmSettings:
+    """The arguments of Eq. 11's alarm tests (:func:`alarm_step`), in one place: the
+    load-transfer factor c that the naming votes take off the wheels is read with these
+    same arguments (:func:`applied_offset_gain`), so that the votes and the test always
+    use one c (0 before the tests are armed). The prior is worth
+    ``BOUND_PRIOR_UPDATES``: the wheels' heading noise is a bound, not a measurement."""
+    return {
+        "arm_updates": params.alarm_arm_updates,
+        "memory_updates": params.alarm_memory_updates,
+        "prior_updates": BOUND_PRIOR_UPDATES,
+    }
+
+
 def _heading_alarm(
     consts: _TickConstants,
     st: UpdateStatus,
@@ -2074,10 +2091,8 @@ def _heading_alarm(
         st.innovation_variance[0],
         alpha,
         learn=learn,
-        arm_updates=params.alarm_arm_updates,
-        memory_updates=params.alarm_memory_updates,
         regressor=turn_regressor,
-        prior_updates=BOUND_PRIOR_UPDATES,
+        **_heading_alarm_settings(params),
     )
     t_ns = st.t_ns
     left_still = evidence.left_still_ticks > 0

@@ -156,6 +156,55 @@ def test_an_offset_learnt_from_noise_is_not_applied() -> None:
     assert offset_gain(stats, 3000) == 0.0
 
 
+def test_the_offset_the_votes_read_is_the_one_the_test_takes_off() -> None:
+    from fusion.change_detection import applied_offset_gain, offset_gain
+
+    # a regressor that explains the innovations (c = 0.5, significant within a few
+    # updates): alarm_step takes c x off only once armed, and applied_offset_gain, which
+    # the naming votes read, says exactly that (before: the votes read the fit before the
+    # test was armed too)
+    rng = np.random.default_rng(4)
+    stats = AlarmStatistics()
+    arm = 50
+    seen_before = seen_after = False
+    for _ in range(120):
+        x = float(rng.normal(0.0, 2.0))
+        nu = 0.5 * x + float(rng.normal(0.0, 0.3))
+        gain = applied_offset_gain(stats, arm_updates=arm, memory_updates=3000)
+        fitted = offset_gain(stats, 3000)
+        stats, verdict = alarm_step(
+            stats,
+            nu * nu,
+            nu,
+            1.0,
+            1e-4,
+            learn=False,
+            arm_updates=arm,
+            memory_updates=3000,
+            regressor=x,
+        )
+        # the residual alarm_step tested is (nu - gain x) / sqrt(m S)
+        assert verdict.residual == pytest.approx((nu - gain * x) / math.sqrt(stats.scale))
+        if stats.updates < arm:
+            assert gain == 0.0
+            seen_before = seen_before or fitted != 0.0
+        else:
+            assert gain == fitted != 0.0
+            seen_after = True
+        stats, _ = alarm_step(
+            stats,
+            nu * nu,
+            nu,
+            1.0,
+            1e-4,
+            learn=True,
+            arm_updates=arm,
+            memory_updates=3000,
+            regressor=x,
+        )
+    assert seen_before and seen_after  # a significant fit existed before arming too
+
+
 @pytest.fixture(scope="module")
 def simulate():
     from bench import diagnosis
