@@ -2464,19 +2464,30 @@ def _update_and_feed_back(
             values.append(rest.sum_accel_x / n - cal.accel_bias_x_mps2)
             values.append(rest.sum_accel_y / n - cal.accel_bias_y_mps2)
         if values:
-            signature = _through_update(signature, P, rows.H, consider, R=rows.R)
-            x, P, st = kalman.update(
+            z = np.array(values)
+            gated_x, gated_P, st = kalman.update(
                 x,
                 P,
-                np.array(values),
+                z,
                 rows.H,
                 rows.R,
                 source="zero_velocity",
                 t_ns=t_ns,
                 consider=consider,
                 gate_probability=params.gate_probability,
-                apply_when_rejected=True,
             )
+            if not st.rejected:
+                signature = _through_update(signature, P, rows.H, consider, R=rows.R)
+                x, P = gated_x, gated_P
+            else:
+                # the robot stands still whatever the innovation says: applied anyway,
+                # after the accelerometer's states that diverged are re-seeded
+                P = _reseeded_accelerometer(P, x, z, rows, params.gate_probability)
+                signature = _through_update(signature, P, rows.H, consider, R=rows.R)
+                x, P, _ = kalman.update(
+                    x, P, z, rows.H, rows.R, source="zero_velocity", t_ns=t_ns, consider=consider
+                )
+                st = _flagged(st, rejected=True, fused=True, deweighted=False)
             statuses.append(st)
     # --- feedback: solutions minus their errors, calibrations plus residuals ----------
     dx = x.tolist()
@@ -2499,6 +2510,49 @@ def _update_and_feed_back(
         cal.gyro_scale + dx[S.S_G] * (1.0 + cal.gyro_scale),
     )
     return solutions, new_cal, P, tuple(statuses), open_events, cusum, clear_streak, signature
+
+
+_ACCELEROMETER_STATES = frozenset((S.V_A, S.B_AX, S.B_AY))
+"""the zero-velocity update's rows that :func:`_reseeded_accelerometer` may re-seed"""
+
+
+def _reseeded_accelerometer(
+    P: Array, x: Array, z: Array, rows: _ZeroVelocityRows, gate_probability: float
+) -> Array:
+    """P with the accelerometer's states whose own row of a zero-velocity update fails
+    the gate (chi-square, 1 degree of freedom) re-seeded: uncorrelated with every other
+    state, their variance grown by the innovation squared. A copy when any is; P itself
+    otherwise.
+
+    Why: a stop is certain (both wheels and the gyro say so), so the update is applied
+    even when its innovations fail the gate; but an accelerometer that died, froze or
+    jumped while driving leaves its integrated speed far off (bench.diagnosis, a dead
+    accelerometer before a stop: v_a 0.99 m/s at rest, NIS 36 700) and its bias rows
+    off by the jump. Applied through the covariance the update then "explained" that by
+    every state correlated with the accelerometer's (through Eq. 12): the wheel scales
+    went from -0.3 % to +28 % and the gyro bias by +0.55 deg/s, so the odometry read
+    0.58 m/s for 0.80 after the stop and the next stop's gyro row raised a
+    gyro_bias_change for a healthy gyro. A row that fails on its own says that the
+    accelerometer's solution is what diverged (as Eq. 12's re-seed of x_a, y_a says):
+    re-seeded, the stop sets its speed to 0 and its biases to what it reads at rest, and
+    moves nothing else. Rows within the gate (a healthy accelerometer; every stop of
+    bench.diagnosis' clean runs) keep their correlations, and a gyro row that fails
+    (a bias that moved while driving) is applied as before."""
+    gate = kalman.chi2_quantile(gate_probability, 1)
+    out = P
+    for row, state in enumerate(rows.states):
+        if state not in _ACCELEROMETER_STATES:
+            continue
+        nu = float(z[row] - x[state])
+        if nu * nu <= gate * (P[state, state] + rows.R[row, row]):
+            continue
+        if out is P:
+            out = P.copy()
+        variance = out[state, state] + nu * nu
+        out[state, :] = 0.0
+        out[:, state] = 0.0
+        out[state, state] = variance
+    return out
 
 
 def _flagged(st: UpdateStatus, *, rejected: bool, fused: bool, deweighted: bool) -> UpdateStatus:
