@@ -368,6 +368,17 @@ class ErrorModelParams(BaseModel):
         allow_inf_nan=False,
         description="wheels quiet this long = at rest; at most 1 h",
     )
+    stopped_encoder_min_speed_mps: float = Field(
+        0.1,
+        gt=0.0,
+        le=100.0,
+        allow_inf_nan=False,
+        description="a wheel that reads no motion while the other wheel and the gyro say it "
+        "rolls at least this fast has a stopped encoder and is left out (see "
+        "_stopped_encoder; 0.1 m/s, ten times rest_speed_mps); a wheel-speed signal that "
+        "reads 0 below a higher speed (a bus sensor's dead band) needs that speed here; at "
+        "most 100 m/s",
+    )
     rest_speed_mps: float = Field(
         0.01,
         gt=0.0,
@@ -607,6 +618,9 @@ class FilterState(NamedTuple):
     # what a turn's load transfer does to the estimation error, per unit of its factor
     # (see _turn_signature): Eq. 11's regressor for the alarm tests
     turn_signature: Array = _NO_SIGNATURE
+    # a wheel whose encoder stopped while it rolled (see _stopped_encoder): the ticks in a
+    # row each wheel read no motion that the other wheel and the gyro contradict
+    still_against_gyro: tuple[int, int] = (0, 0)
 
 
 class FusionOutput(NamedTuple):
@@ -1046,6 +1060,32 @@ def step(
     else:
         accel_x, accel_y = state.last_accel_x, state.last_accel_y
 
+    # a stopped encoder is left out: its travel from the other wheel and the gyro
+    stopped, still_against_gyro = _stopped_encoder(
+        state.still_against_gyro, frame, wheels_ok and not blind, gyro_ok, yaw_rate, track, params
+    )
+    if stopped == "left_wheel":
+        d_left = d_right - yaw_rate * track * dt
+    elif stopped == "right_wheel":
+        d_right = d_left + yaw_rate * track * dt
+    if stopped:
+        other = "right wheel" if stopped == "left_wheel" else "left wheel"
+        should = abs(d_left if stopped == "left_wheel" else d_right) / dt
+        open_events, ev = open_events.open(
+            "encoder_stopped",
+            "wheels",
+            frame.t_ns,
+            f"the {stopped.replace('_', ' ')}: its encoder has read no motion for "
+            f"{max(still_against_gyro) * dt:.2f} s while the {other} and the gyro say it "
+            f"rolls at {should:.2f} m/s; its travel is taken from them (the {other}'s less "
+            "the gyro's turn, the wheels de-weighted) until it counts again",
+            stopped,
+            should,
+            "m/s",
+        )
+        if ev is not None:
+            events.append(ev)
+
     # (the HAL's verdicts; the plausibility monitor's have events of their own)
     sensors_ok = (
         wheels_ok,
@@ -1148,7 +1188,7 @@ def step(
 
     # --- predict (Eq. 10) --------------------------------------------------------------------
     consts = _tick_constants(params, dt)
-    deweighted = not wheels_ok or state.wheel_event_open
+    deweighted = not wheels_ok or state.wheel_event_open or bool(stopped)
     lever = geometry.accel_lever_arm_m
     common_var, diff_var = odometry_model.slip_variances(
         d_left,
@@ -1473,6 +1513,7 @@ def step(
         rest_alarm,
         rest_alarm_clear,
         signature,
+        still_against_gyro,
     )
     pose = Pose2D(
         frame.t_ns, solutions.x_e, solutions.y_e, solutions.theta_g + yaw_rate * heading_delay_s
@@ -1484,6 +1525,70 @@ def step(
 
 
 _EMPTY_PERIOD = PeriodAccumulator()
+
+
+_STOPPED_ENCODER_TICKS = 2
+"""ticks in a row a wheel must read no motion against the other wheel and the gyro before
+its encoder counts as stopped (one tick is a count's flicker or a late sample)"""
+
+
+def _stopped_encoder(
+    still: tuple[int, int],
+    frame: SensorFrame,
+    wheels_ok: bool,
+    gyro_ok: bool,
+    yaw_rate: float,
+    track: float,
+    params: ErrorModelParams,
+) -> tuple[str, tuple[int, int]]:
+    """Which wheel's encoder has stopped while the wheel rolls ("left_wheel",
+    "right_wheel" or ""), and the ticks in a row each wheel read no motion against the
+    other wheel and the gyro.
+
+    A wheel rolls as far as the other one less the turn: d_left = d_right - omega track dt
+    (and the other way round). A wheel that read at most 1.5 counts in a tick while the
+    other wheel and the gyro say it rolled more than 5 counts, more than half the other
+    wheel's travel and at least ``stopped_encoder_min_speed_mps`` (0.1 m/s), for
+    ``_STOPPED_ENCODER_TICKS`` ticks in a row, has lost its pulses (a broken wire, a
+    dirty disk, a counter that froze): nothing else reads 0 then. Not
+    such a case: a wheel standing in a pivot about it (its predicted travel is ~0, within
+    the track's tolerance times the other's: the half), and a stop, where each side
+    reaches 0 at its own time (the Husky's wheel speeds: one side at 0, the other at
+    0.01 m/s for a few ticks, 1000 of its 0.01 mm counts a second; with the 5 counts alone
+    that raised two false encoder_stopped alarms on its drive).
+
+    The filter then takes that wheel's travel from the other wheel and the gyro and
+    de-weights the wheels (their heading follows the gyro, so Eq. 11 learns nothing from
+    it), as it leaves a dead gyro or accelerometer out (:mod:`fusion.plausibility`).
+    Before, it fused the zero: the speed fell to half, bench.diagnosis' encoder stops of
+    1.3-2.6 s at 1 m/s cost 0.5-1.35 m of end-point error (0.06-0.27 m without the
+    fault), and the wheel scales that the stop had moved raised alarms for seconds after
+    it. Raw distances are compared (the calibration is what a bad sensor corrupts); the
+    gyro rate is compensated (its bias is 10^-3 of the bound)."""
+    if not (wheels_ok and gyro_ok):
+        return "", (0, 0)
+    dt = frame.dt_s
+    resolution = params.wheel_resolution_m
+    quiet = 1.5 * resolution
+    moving = max(5.0 * resolution, params.stopped_encoder_min_speed_mps * dt)
+    turn = yaw_rate * track * dt
+    d_left, d_right = frame.d_left_m, frame.d_right_m
+    left_should, right_should = d_right - turn, d_left + turn
+    left = (
+        still[0] + 1
+        if abs(d_left) <= quiet and abs(left_should) > max(moving, 0.5 * abs(d_right))
+        else 0
+    )
+    right = (
+        still[1] + 1
+        if abs(d_right) <= quiet and abs(right_should) > max(moving, 0.5 * abs(d_left))
+        else 0
+    )
+    if left >= _STOPPED_ENCODER_TICKS and left >= right:
+        return "left_wheel", (left, right)
+    if right >= _STOPPED_ENCODER_TICKS:
+        return "right_wheel", (left, right)
+    return "", (left, right)
 
 
 def detect_rest(

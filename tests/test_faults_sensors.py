@@ -134,11 +134,13 @@ def test_no_fault_reference(runs) -> None:
 
 def test_encoder_stops_while_the_gyro_shows_motion(runs) -> None:
     run = runs("encoder_stop")
-    latency = run.first(lambda m: m.startswith("change detected: encoder_stopped on odometry_gy"))
-    assert latency <= 0.2
+    # told from the other wheel and the gyro within two ticks (fusion.error_model.
+    # _stopped_encoder; before, from Eq. 11's next alarm, 0.06 s)
+    latency = run.first(lambda m: m.startswith("change detected: encoder_stopped on wheels"))
+    assert latency <= 0.05
     stop = next(m for _t, m in run.diagnostics() if "encoder_stopped on" in m)
     assert "the left wheel: its encoder has read no motion" in stop  # the stopped one
-    assert "NIS" in stop and "alarm threshold" in stop  # the evidence
+    assert "the right wheel and the gyro say it rolls at" in stop  # the evidence
     # no wheel-slip alarm besides it: the stop is one event, ended when the wheel turns
     assert not [m for _t, m in run.diagnostics() if "wheel_slip on" in m]
     ended = run.first(lambda m: m.startswith("change ended: encoder_stopped"))
@@ -146,8 +148,11 @@ def test_encoder_stops_while_the_gyro_shows_motion(runs) -> None:
     # the gyro showed motion all along: rate ~ v tan(phi) / L at 5 deg
     yaw = [s["yaw_rate_rps"] for s in run.back.decoded("/estimate/state")[600:800]]
     assert min(abs(r) for r in yaw) > 0.2
+    # its travel came from the right wheel and the gyro meanwhile: the end point is where
+    # a run without the fault ends (0.02 m; the bound was 1.3 m while the stopped wheel's
+    # zeros were fused and the speed fell to half for 2 s)
     epe = run.end_point_error()
-    assert epe <= 1.3
+    assert epe <= 0.1, epe
     assert epe <= run.end_point_error("/baseline/odometry/pose")
 
 

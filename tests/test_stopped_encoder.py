@@ -1,0 +1,74 @@
+"""A wheel whose encoder stops while it rolls is left out, its travel taken from the other
+wheel and the gyro (``fusion.error_model._stopped_encoder``); a wheel that truly stands
+in a pivot about it is not."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from synthetic_motion import DT, DT_NS, GEOMETRY
+
+from fusion.error_model import ErrorModelFilter, FusionOutput
+from fusion.types import SensorFrame
+
+TRACK = GEOMETRY.track_m
+
+
+_RNG = np.random.default_rng(7)
+
+
+def _frame(k: int, d_left: float, d_right: float, yaw_rate: float) -> SensorFrame:
+    """A tick of exact wheel travel and a gyro with white noise (0.1 deg/s: a live gyro
+    never holds its value; one that does is a stuck gyro, fusion.plausibility)."""
+    noise = float(_RNG.normal(0.0, math.radians(0.1)))
+    return SensorFrame(k * DT_NS, DT, d_left, d_right, yaw_rate + noise, 0.0, 0.0)
+
+
+def _run(frames: list[SensorFrame]) -> list[FusionOutput]:
+    f = ErrorModelFilter(GEOMETRY)
+    return [f.step(frame) for frame in frames]
+
+
+def _opened(outputs: list[FusionOutput], cause: str) -> list[tuple[int, str]]:
+    return [
+        (k, ev.component)
+        for k, out in enumerate(outputs)
+        for ev in out.events
+        if ev.cause == cause and ev.end_ns is None
+    ]
+
+
+def test_a_stopped_encoder_is_left_out_and_the_speed_holds() -> None:
+    # 2 s at rest, 6 s straight at 1 m/s; from 4 s the left encoder reads nothing for 2 s
+    v = 1.0
+    frames = []
+    for k in range(1, 801):
+        moving = k > 200
+        d = v * DT if moving else 0.0
+        left = 0.0 if 400 < k <= 600 else d
+        frames.append(_frame(k, left, d, 0.0))
+    out = _run(frames)
+    opened = _opened(out, "encoder_stopped")
+    assert opened and opened[0][1] == "left_wheel"
+    assert 401 <= opened[0][0] <= 403  # two ticks of evidence
+    # its travel came from the right wheel and the gyro: the speed held at 1 m/s, not 0.5
+    assert all(abs(o.speed_mps - v) < 0.02 for o in out[410:600])
+    # the wheels' heading followed the gyro: no turn was dead-reckoned
+    assert abs(out[-1].pose.theta_rad) < 0.01
+    assert abs(out[-1].pose.x_m - v * 6.0) < 0.05  # where a run without the fault ends
+    closed = [ev for o in out for ev in o.events if ev.cause == "encoder_stopped" and ev.end_ns]
+    assert closed and closed[0].end_ns <= 7.0e9  # ended within 1 s of counting again
+
+
+def test_a_wheel_standing_in_a_pivot_about_it_is_no_stopped_encoder() -> None:
+    # a skid-steer pivoting about its left track: the left wheel stands, the right rolls
+    # at 0.5 m/s and the gyro turns at 0.5 / track: the wheels and the gyro agree
+    v = 0.5
+    frames = [_frame(k, 0.0, 0.0, 0.0) for k in range(1, 201)]
+    frames += [_frame(k, 0.0, v * DT, v / TRACK) for k in range(201, 501)]
+    out = _run(frames)
+    assert _opened(out, "encoder_stopped") == []
+    # ... and the left wheel's zero is fused as read: the centre moves at v / 2
+    assert all(abs(o.speed_mps - 0.5 * v) < 0.01 for o in out[220:500])
+    assert math.isfinite(out[-1].pose.x_m)
