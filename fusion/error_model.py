@@ -966,6 +966,10 @@ def _transition_and_noise(
     )
     if gyro_deweight != 1.0:
         Q[S.TH_G, S.TH_G] *= gyro_deweight * gyro_deweight
+        # (the gyro heading is then the wheels' turn or a held rate, not the gyro's: its
+        # error no longer integrates the gyro's bias and scale errors)
+        F[S.TH_G, S.B_G] = 0.0
+        F[S.TH_G, S.S_G] = 0.0
     if accel_deweight != 1.0:
         Q[S.V_A, S.V_A] *= accel_deweight * accel_deweight
     return F, Q
@@ -1047,6 +1051,14 @@ def step(
     gyro_ok = frame.gyro_valid and math.isfinite(frame.yaw_rate_rps) and not watch.gyro_excluded
     if gyro_ok:
         yaw_rate = (frame.yaw_rate_rps - cal.gyro_bias_rps) / (1.0 + cal.gyro_scale)
+    elif wheels_ok:
+        # The gyro is out (marked invalid, or left out as dead or implausible): its heading
+        # follows the wheels' turn, the other witness of the yaw rate, with its variance
+        # growing as the de-weighted gyro's (_transition_and_noise). Holding the last rate
+        # instead turned the heading on as the robot went straight, or not at all as it
+        # turned: bench.diagnosis' gyro that reads its zero-rate code for 1-3 s in a turn
+        # (flagged stuck by the HAL 0.5 s after it died) ended 3.5-3.9 m from the truth.
+        yaw_rate = (d_right - d_left) / (track * dt)
     else:
         yaw_rate = state.last_yaw_rate
     accel_ok = (

@@ -72,3 +72,28 @@ def test_a_wheel_standing_in_a_pivot_about_it_is_no_stopped_encoder() -> None:
     # ... and the left wheel's zero is fused as read: the centre moves at v / 2
     assert all(abs(o.speed_mps - 0.5 * v) < 0.01 for o in out[220:500])
     assert math.isfinite(out[-1].pose.x_m)
+
+
+def test_while_the_gyro_is_out_its_heading_follows_the_wheels() -> None:
+    # 2 s at rest, then 1 m/s: straight, a 1 s turn at 0.3 rad/s, straight again; the
+    # gyro is marked invalid from 3 s to 5.5 s, over the whole turn. Holding its last
+    # rate (0) missed the 0.3 rad turn; the wheels saw it.
+    v, omega = 1.0, 0.3
+    frames = []
+    for k in range(1, 801):
+        t = k * DT
+        moving = t > 2.0
+        w = omega if 3.5 < t <= 4.5 else 0.0
+        d_left = (v - 0.5 * w * TRACK) * DT if moving else 0.0
+        d_right = (v + 0.5 * w * TRACK) * DT if moving else 0.0
+        frame = _frame(k, d_left, d_right, w)
+        if 3.0 < t <= 5.5:
+            frame = SensorFrame(
+                frame.t_ns, DT, d_left, d_right, math.nan, 0.0, 0.0, gyro_valid=False
+            )
+        frames.append(frame)
+    out = _run(frames)
+    # during the outage, after the turn (t = 5.2 s): the heading has turned with the robot
+    assert abs(out[519].pose.theta_rad - omega * 1.0) < 0.01
+    # ... and the gyro, back, is fused again without a jump of the heading
+    assert abs(out[-1].pose.theta_rad - out[519].pose.theta_rad) < 0.01
