@@ -49,6 +49,7 @@ from __future__ import annotations
 
 import math
 from collections import deque
+from collections.abc import Callable
 from typing import Any, NamedTuple, TypedDict
 
 import numpy as np
@@ -621,6 +622,12 @@ class FilterState(NamedTuple):
     # a wheel whose encoder stopped while it rolled (see _stopped_encoder): the ticks in a
     # row each wheel read no motion that the other wheel and the gyro contradict
     still_against_gyro: tuple[int, int] = (0, 0)
+    # the gyro left out because Eq. 11's gate failed as it misbehaved (_gyro_suspended),
+    # and the ticks in a row it has since lived and agreed with the wheels
+    gyro_suspended: bool = False
+    gyro_agreeing_ticks: int = 0
+    gyro_lived_ticks: int = 0  # ... and of those, the ticks its value moved
+    gyro_raw_rps: float = math.nan  # the last frame's yaw rate, as read
 
 
 class FusionOutput(NamedTuple):
@@ -1048,7 +1055,15 @@ def step(
             open_events, ev = open_events.close(verdict.cause, frame.t_ns)
         if ev is not None:
             events.append(ev)
-    gyro_ok = frame.gyro_valid and math.isfinite(frame.yaw_rate_rps) and not watch.gyro_excluded
+    gyro_suspended, gyro_agreeing, gyro_lived = _gyro_suspended(
+        state, frame, wheels_ok and not blind, watch, params
+    )
+    gyro_ok = (
+        frame.gyro_valid
+        and math.isfinite(frame.yaw_rate_rps)
+        and not watch.gyro_excluded
+        and not gyro_suspended
+    )
     if gyro_ok:
         yaw_rate = (frame.yaw_rate_rps - cal.gyro_bias_rps) / (1.0 + cal.gyro_scale)
     elif wheels_ok:
@@ -1101,7 +1116,7 @@ def step(
     # (the HAL's verdicts; the plausibility monitor's have events of their own)
     sensors_ok = (
         wheels_ok,
-        gyro_ok or (watch.gyro_excluded and frame.gyro_valid),
+        gyro_ok or ((watch.gyro_excluded or gyro_suspended) and frame.gyro_valid),
         accel_ok or (watch.accel_excluded and frame.accel_valid),
     )
     if sensors_ok != state.sensors_ok:  # a sensor turned invalid or came back
@@ -1351,6 +1366,14 @@ def step(
         statuses: tuple[UpdateStatus, ...] = ()
         wheel_event_open = state.wheel_event_open
     else:
+        # the gyro, if Eq. 11's gate fails: did it do what it never does (a jump to a value,
+        # a frozen value) in the direction that parted the headings?
+        period_s = consts.period_ticks * dt
+        alarm_now, evidence_now = heading_alarm, evidence
+
+        def gyro_suspect(nu: float) -> bool:
+            return _gyro_misbehaved(evidence_now, alarm_now, nu, period_s) is not None
+
         # Eq. 11's innovation offset per unit of the load-transfer factor (H sigma before
         # the period's updates, the first of which is Eq. 11)
         turn_regressor = float(signature[S.TH_E] - signature[S.TH_G])
@@ -1385,8 +1408,17 @@ def step(
             rest if fuse_rest else None,
             watch,
             signature,
+            gyro_suspect,
         )
         for st in statuses:
+            if (
+                st.source == "odometry_gyro_heading"
+                and st.rejected
+                and wheels_ok
+                and gyro_suspect(st.innovation[0])
+            ):
+                # (Eq. 11 put the jump into its heading)
+                gyro_suspended, gyro_agreeing, gyro_lived = True, 0, 0
             if st.source == "odometry_gyro_heading":
                 learn = (
                     wheels_ok
@@ -1526,6 +1558,10 @@ def step(
         rest_alarm_clear,
         signature,
         still_against_gyro,
+        gyro_suspended,
+        gyro_agreeing,
+        gyro_lived,
+        frame.yaw_rate_rps,
     )
     pose = Pose2D(
         frame.t_ns, solutions.x_e, solutions.y_e, solutions.theta_g + yaw_rate * heading_delay_s
@@ -1537,6 +1573,51 @@ def step(
 
 
 _EMPTY_PERIOD = PeriodAccumulator()
+
+
+_GYRO_READMIT_TICKS = 50
+"""ticks (0.5 s) a suspended gyro must live and agree with the wheels to be fused again"""
+
+
+def _gyro_suspended(
+    state: FilterState,
+    frame: SensorFrame,
+    wheels_ok: bool,
+    watch: plausibility.PlausibilityState,
+    params: ErrorModelParams,
+) -> tuple[bool, int, int]:
+    """(whether the gyro stays left out, the ticks in a row it has agreed with the
+    wheels, how many of them its value moved).
+
+    A gyro is suspended when Eq. 11's gate fails as it does what it never does in normal
+    operation (:func:`_gyro_misbehaved`: its value jumped beyond twice the largest
+    one-tick change learnt, towards parting the headings, or froze): a gyro that died to
+    its zero-rate code in a turn, or stuck. The update then put the jump into the gyro
+    heading (:func:`_heading_update`) and, left out, it follows the wheels' turn
+    (:func:`step`). Before, the gate blamed the wheels: their heading was pulled onto the
+    dead gyro's for the 0.5 s until the HAL flagged the code stuck, and bench.diagnosis'
+    gyro that dies in a turn ended ~3 m from the truth. It is fused again once it has
+    agreed with the wheels' turn rate (low-passed over 0.5 s, within the plausibility
+    monitor's bound, 5 deg/s) for ``_GYRO_READMIT_TICKS`` in a row and *lived* on at
+    least half of them (its value moved by a tenth of a code from the tick before: a
+    dead or frozen gyro does not, a live one's noise does on most ticks)."""
+    if not state.gyro_suspended:
+        return False, 0, 0
+    if not (frame.gyro_valid and math.isfinite(frame.yaw_rate_rps) and wheels_ok):
+        return True, 0, 0
+    cal = state.calibration
+    rate = (frame.yaw_rate_rps - cal.gyro_bias_rps) / (1.0 + cal.gyro_scale)
+    if abs(rate - watch.turn_rate_lp_rps) >= plausibility.GYRO_BOUND_RPS:
+        return True, 0, 0
+    moved = (
+        abs(frame.yaw_rate_rps - state.gyro_raw_rps) > _FROZEN_CODES * params.gyro_resolution_rps
+    )
+    agreeing = state.gyro_agreeing_ticks + 1
+    lived = state.gyro_lived_ticks + (1 if moved else 0)
+    readmit = agreeing >= _GYRO_READMIT_TICKS and 2 * lived >= agreeing
+    if readmit:
+        return False, 0, 0
+    return True, agreeing, lived
 
 
 _STOPPED_ENCODER_TICKS = 2
@@ -2436,6 +2517,7 @@ def _update_and_feed_back(
     rest: RestAccumulator | None = None,
     watch: plausibility.PlausibilityState | None = None,
     signature: Array = _NO_SIGNATURE,
+    gyro_suspect: Callable[[float], bool] | None = None,
 ) -> tuple[
     Solutions,
     Calibration,
@@ -2476,6 +2558,7 @@ def _update_and_feed_back(
             consts.gyro_lead_s - params.wheel_delay_s,
             consider,
             watch,
+            gyro_suspect,
         )
         statuses.append(st)
         if st.fused:
@@ -2704,6 +2787,7 @@ def _heading_update(
     heading_delay_s: float,
     consider: NDArray[np.bool_] | None,
     watch: plausibility.PlausibilityState | None = None,
+    gyro_suspect: Callable[[float], bool] | None = None,
 ) -> tuple[
     Array, Array, UpdateStatus, OpenEvents, CusumState, int, list[ChangeEvent], tuple[Array, Array]
 ]:
@@ -2715,7 +2799,11 @@ def _heading_update(
     (:func:`fusion.plausibility.heading_drift_culprit`): then it is a ``gyro_bias_change``
     event, any open wheel event is closed as re-attributed, the encoders keep their
     weight and the gyro bias's variance grows by the change's size squared, so that the
-    update moves the bias rather than the wheels' heading."""
+    update moves the bias rather than the wheels' heading. When the gate fails and
+    ``gyro_suspect(nu)`` (the gyro jumped to a value or froze, :func:`_gyro_misbehaved`),
+    the gyro's heading is de-weighted instead of the wheels', so that the update puts
+    what parted the headings into the gyro heading; the caller then leaves the gyro out
+    (:func:`_gyro_suspended`)."""
     events: list[ChangeEvent] = []
     # The gyro heading is the heading of gyro_delay_s ago (its filters) less half a tick
     # (each rate sample is integrated over the tick that ends at it): advance it.
@@ -2738,6 +2826,15 @@ def _heading_update(
     )
     nu = st.innovation[0]
     rejected = st.rejected
+    if rejected and wheels_ok and gyro_suspect is not None and gyro_suspect(nu):
+        P = P.copy()
+        gate = kalman.chi2_quantile(params.gate_probability, 1)
+        P[S.TH_G, S.TH_G] += max(0.0, nu * nu / gate - st.innovation_variance[0])
+        x, P_new, _ = kalman.update(
+            x, P, z, H, R, source="odometry_gyro_heading", t_ns=t_ns, consider=consider
+        )
+        st = _flagged(st, rejected=True, fused=True, deweighted=False)
+        return x, P_new, st, open_events, cusum, clear_streak, events, (P, R)
     normalised = nu / math.sqrt(st.innovation_variance[0])
     cusum, alarm = cusum_step(cusum, normalised, params.cusum_drift_k, params.cusum_threshold_h)
     if (rejected or alarm) and watch is not None:

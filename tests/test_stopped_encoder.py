@@ -97,3 +97,39 @@ def test_while_the_gyro_is_out_its_heading_follows_the_wheels() -> None:
     assert abs(out[519].pose.theta_rad - omega * 1.0) < 0.01
     # ... and the gyro, back, is fused again without a jump of the heading
     assert abs(out[-1].pose.theta_rad - out[519].pose.theta_rad) < 0.01
+
+
+def _turning_drive_with_a_dead_gyro(
+    dies: tuple[float, float],
+) -> tuple[list[SensorFrame], list[float]]:
+    """1 m/s from 2 s; a turn eased in over 8-9 s to 0.5 rad/s and held to 14 s; the gyro
+    reads 0 rad/s, flat (dead, still marked valid), from ``dies[0]`` to ``dies[1]``.
+    Frames and the true heading after each."""
+    v, omega_max = 1.0, 0.5
+    frames, headings, heading = [], [], 0.0
+    for k in range(1, 1401):
+        t = k * DT
+        moving = t > 2.0
+        omega = omega_max * min(max(t - 8.0, 0.0), 1.0)
+        d_left = (v - 0.5 * omega * TRACK) * DT if moving else 0.0
+        d_right = (v + 0.5 * omega * TRACK) * DT if moving else 0.0
+        heading += omega * DT if moving else 0.0
+        frame = _frame(k, d_left, d_right, omega)
+        if dies[0] < t <= dies[1]:
+            frame = SensorFrame(frame.t_ns, DT, d_left, d_right, 0.0, 0.0, 0.0)
+        frames.append(frame)
+        headings.append(heading)
+    return frames, headings
+
+
+def test_a_gyro_that_dies_in_a_turn_is_left_out_until_it_lives_again() -> None:
+    frames, truth = _turning_drive_with_a_dead_gyro((11.0, 12.5))
+    out = _run(frames)
+    # Eq. 11's gate failed as its value jumped to 0: the gyro heading took the jump and,
+    # left out, followed the wheels (before: the gate blamed the wheels, whose heading
+    # was pulled onto the dead gyro's, 0.5 rad/s for as long as it was dead)
+    k = round(12.4 / DT) - 1
+    assert abs(out[k].pose.theta_rad - truth[k]) < 0.03
+    # alive again, it is fused again (Eq. 11 resumes) and the heading holds
+    assert any(st.source == "odometry_gyro_heading" for o in out[1300:] for st in o.statuses)
+    assert abs(out[-1].pose.theta_rad - truth[-1]) < 0.03
