@@ -49,7 +49,7 @@ from __future__ import annotations
 
 import math
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from typing import Any, NamedTuple, TypedDict
 
 import numpy as np
@@ -1470,6 +1470,7 @@ def step(
                 evidence = evidence._replace(
                     recent_innovations=recent, recent_votes=votes, slow_votes=slow_votes
                 )
+                reported = len(events)
                 open_events, heading_alarm, alarm_clear = _heading_alarm(
                     consts,
                     st,
@@ -1484,6 +1485,8 @@ def step(
                     watch,
                     turn_regressor,
                 )
+                if not gyro_suspect(st.innovation[0]):
+                    P = _accommodated_bias_step(P, events[reported:], params)
             elif st.source == "zero_velocity":
                 open_events, rest_alarm, rest_alarm_clear = _rest_gyro_alarm(
                     consts, st, at_rest, rest_alarm, rest_alarm_clear, open_events, events
@@ -1573,6 +1576,42 @@ def step(
 
 
 _EMPTY_PERIOD = PeriodAccumulator()
+
+
+def _accommodated_bias_step(
+    P: Array, new_events: Sequence[ChangeEvent], params: ErrorModelParams
+) -> Array:
+    """P with the gyro bias's variance grown by the square of a bias step that Eq. 11's
+    alarm has just named (a ``gyro_bias_change`` event of the odometry-gyro heading, its
+    size in deg/s, at most three times the gyro's turn-on bias specification
+    ``gyro_bias_sigma_rps``), or P itself.
+
+    Fault accommodation: the filter's model says the bias walks by 0.01 deg/s a second
+    root, so a 1 deg/s step is ~10^4 years of walk; left to that model the filter
+    explains the headings parting by the wheel scales and the track instead (at a constant
+    speed, and in a steady turn, Eq. 11 cannot tell them apart), the bias estimate hardly
+    moves (bench.diagnosis, a +0.61 deg/s step: -0.228 deg/s before and 6 s after) and
+    the wrong scales cost the run its end point. Once the alarm has named the gyro (its
+    votes against the lateral accelerometer, or the step's shape), the step's size is
+    what the bias may have moved by; the next updates then learn it. Not accommodated
+    (the caller's and this check): a gyro that misbehaved (:func:`_gyro_misbehaved`: a
+    jump to a value, a frozen value; its "step" is its death, and it may be left out), and
+    a "step" beyond three times the bias specification, which is no bias step (a slip
+    burst inside the shape test's window once read as +55 deg/s, and accommodated, the
+    filter's bias followed it into a cascade of alarms: bench.diagnosis, slip draw 8)."""
+    bound = 3.0 * params.gyro_bias_sigma_rps
+    for event in new_events:
+        if (
+            event.cause == "gyro_bias_change"
+            and event.source == _HEADING_SOURCE
+            and event.end_ns is None
+            and event.unit == "deg/s"
+            and abs(math.radians(event.size)) <= bound
+        ):
+            step = math.radians(event.size)
+            P = P.copy()
+            P[S.B_G, S.B_G] += step * step
+    return P
 
 
 _GYRO_READMIT_TICKS = 50

@@ -3,7 +3,7 @@ raw readings as a broken sensor would), each run of ``posd run --offline`` readi
 MCAP back: when the fault is named in /diagnostics, and how much the fused end point
 degrades against the simulated truth.
 
-Figures of fusion as of 2026-12-17 07:40 UTC (they move a little with the filter).
+Figures of fusion as of 2026-12-18 16:20 UTC (they move a little with the filter).
 The robot: the paper's first scenario (2 s rest, 10 s driving a 5 deg turn at 1 m/s,
 then a stop; 14 s simulated), seeded, so every figure below is reproducible. Faults
 start at simulated t = 6.0 s, mid-turn (the gyro shows ~0.34 rad/s). Without a fault the
@@ -14,19 +14,20 @@ Measured (and asserted, with the bound in parentheses):
 =====================  ==========================================  =========  ===========
 fault                  named in /diagnostics                       latency    end point
 =====================  ==========================================  =========  ===========
-encoder_stop left,     change "encoder_stopped on odometry_gyro_   0.09 s     1.04 m
-  6-8 s                heading: the left wheel: its encoder has    (<= 0.2)   (<= 1.3)
-                       read no motion ..." (ends after 2.0 s)
+encoder_stop left,     change "encoder_stopped on wheels: the      0.02 s     0.020 m
+  6-8 s                left wheel: its encoder has read no         (<= 0.05)  (<= 0.1)
+                       motion ... the right wheel and the gyro
+                       say it rolls at ..." (ends after 2.1 s)
 counter_jump right     "right_wheel (enc_rr) invalid: counter_jump" 0.00 s    0.019 m
   +400 counts                                                      (<= 0.02)  (no worse +2 cm)
 adc_stuck gyro at the  "yaw_rate (gyro_z) invalid: saturated"       0.00 s    0.020 m
   high rail, 6-8 s                                                 (<= 0.02)  (+2 cm)
 adc_stuck accel_x at   "accel_x (accel_x) invalid: saturated"       0.00 s    0.021 m
   the low rail, 6-8 s                                              (<= 0.02)  (+2 cm)
-adc_stuck gyro at      "yaw_rate (gyro_z) invalid: stuck" (the      0.51 s    0.33 m
+adc_stuck gyro at      "yaw_rate (gyro_z) invalid: stuck" (the      0.51 s    0.31 m
   code 600, 6-8 s      channel's stuck_after_s = 0.5 s); no wheel   (<= 0.6)  (<= 0.5)
                        event before it
-gyro_bias_step         change "gyro_bias_change on                   1.5 s    0.41 m
+gyro_bias_step         change "gyro_bias_change on                   1.5 s    0.34 m
   +0.05 rad/s from 6 s odometry_gyro_heading: the gyro: its rate     (<= 2.0)  (<= 0.5)
                        moved ..." (Eq. 11's alarm CUSUM, the lateral
                        accelerometer's vote; fusion.plausibility.
@@ -37,8 +38,10 @@ gyro_bias_step         change "gyro_bias_change on                   1.5 s    0.
 detected sensor fault are marked invalid in /raw and /sensor, and the error is at worst
 that of the dead-reckoning baselines run on the same faulty data (odometry 1.42 m for the
 stopped encoder, gyrodometry 0.86 m for the bias step). An encoder that stops for 2 s at
-1 m/s is missing 2 m on one wheel, so half of that shows up along the track: the filter
-detects the slip but still takes its speed from both wheels.
+1 m/s is missing 2 m on one wheel: the filter takes that wheel's travel from the other
+wheel and the gyro meanwhile (fusion.error_model._stopped_encoder; before, half of the
+2 m showed up along the track, 1.04 m), and a bias step the alarm names is accommodated
+(the bias's variance grows by its size squared: 0.41 -> 0.34 m).
 """
 
 from __future__ import annotations

@@ -1,12 +1,22 @@
-"""A wheel whose encoder stops while it rolls is left out, its travel taken from the other
-wheel and the gyro (``fusion.error_model._stopped_encoder``); a wheel that truly stands
-in a pivot about it is not."""
+"""Sensors that stop or die while the robot drives, and a gyro bias that steps: what the
+error-model filter does with them (issue 18's fault classes, measured by where the run
+ends in bench.diagnosis).
+
+- A wheel whose encoder stops while it rolls is left out, its travel taken from the
+  other wheel and the gyro (``fusion.error_model._stopped_encoder``); a wheel that truly
+  stands in a pivot about it is not.
+- While the gyro is out, its heading follows the wheels' turn.
+- A gyro that dies in a turn (a jump to its zero-rate code) is suspended until it lives
+  and agrees with the wheels again (``_gyro_suspended``).
+- A bias step the alarm names is accommodated (``_accommodated_bias_step``).
+"""
 
 from __future__ import annotations
 
 import math
 
 import numpy as np
+import pytest
 from synthetic_motion import DT, DT_NS, GEOMETRY
 
 from fusion.error_model import ErrorModelFilter, FusionOutput
@@ -133,3 +143,30 @@ def test_a_gyro_that_dies_in_a_turn_is_left_out_until_it_lives_again() -> None:
     # alive again, it is fused again (Eq. 11 resumes) and the heading holds
     assert any(st.source == "odometry_gyro_heading" for o in out[1300:] for st in o.statuses)
     assert abs(out[-1].pose.theta_rad - truth[-1]) < 0.03
+
+
+def test_a_bias_step_named_by_the_alarm_is_accommodated_within_the_bias_spec() -> None:
+    from fusion.change_detection import ChangeEvent
+    from fusion.error_model import ErrorModelParams, _accommodated_bias_step
+    from fusion.models import StateIndex as S
+
+    params = ErrorModelParams()
+    P = np.eye(S.SIZE) * 1e-6
+
+    def event(size: float, source: str = "odometry_gyro_heading") -> ChangeEvent:
+        return ChangeEvent("gyro_bias_change", source, 0, None, "", "gyro", size, "deg/s")
+
+    grown = _accommodated_bias_step(P, [event(1.2)], params)
+    assert grown[S.B_G, S.B_G] == pytest.approx(1e-6 + math.radians(1.2) ** 2)
+    assert grown[S.TH_G, S.TH_G] == P[S.TH_G, S.TH_G]  # nothing else
+    # beyond 3 x the turn-on bias spec (2 deg/s) it is no bias step; a stop's gyro row
+    # is its own update; an ended event or a wheel's is not the gyro's step
+    assert _accommodated_bias_step(P, [event(55.3)], params) is P
+    assert _accommodated_bias_step(P, [event(1.2, "zero_velocity")], params) is P
+    from dataclasses import replace
+
+    assert _accommodated_bias_step(P, [replace(event(1.2), end_ns=5)], params) is P
+    wheel = ChangeEvent(
+        "sustained_wheel_slip", "odometry_gyro_heading", 0, None, "", "left_wheel", 2.0, "%"
+    )
+    assert _accommodated_bias_step(P, [wheel], params) is P
