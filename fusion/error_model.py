@@ -1486,7 +1486,7 @@ def step(
                     turn_regressor,
                 )
                 if not gyro_suspect(st.innovation[0]):
-                    P = _accommodated_bias_step(P, events[reported:], params)
+                    P = _accommodated_change(P, events[reported:], params)
             elif st.source == "zero_velocity":
                 open_events, rest_alarm, rest_alarm_clear = _rest_gyro_alarm(
                     consts, st, at_rest, rest_alarm, rest_alarm_clear, open_events, events
@@ -1578,27 +1578,37 @@ def step(
 _EMPTY_PERIOD = PeriodAccumulator()
 
 
-def _accommodated_bias_step(
+def _accommodated_change(
     P: Array, new_events: Sequence[ChangeEvent], params: ErrorModelParams
 ) -> Array:
-    """P with the gyro bias's variance grown by the square of a bias step that Eq. 11's
-    alarm has just named (a ``gyro_bias_change`` event of the odometry-gyro heading, its
-    size in deg/s, at most three times the gyro's turn-on bias specification
-    ``gyro_bias_sigma_rps``), or P itself.
+    """P with the variance of what a sustained change that Eq. 11's alarm has just named
+    moved, grown (fault accommodation), or P itself:
 
-    Fault accommodation: the filter's model says the bias walks by 0.01 deg/s a second
-    root, so a 1 deg/s step is ~10^4 years of walk; left to that model the filter
-    explains the headings parting by the wheel scales and the track instead (at a constant
-    speed, and in a steady turn, Eq. 11 cannot tell them apart), the bias estimate hardly
-    moves (bench.diagnosis, a +0.61 deg/s step: -0.228 deg/s before and 6 s after) and
-    the wrong scales cost the run its end point. Once the alarm has named the gyro (its
-    votes against the lateral accelerometer, or the step's shape), the step's size is
-    what the bias may have moved by; the next updates then learn it. Not accommodated
-    (the caller's and this check): a gyro that misbehaved (:func:`_gyro_misbehaved`: a
-    jump to a value, a frozen value; its "step" is its death, and it may be left out), and
-    a "step" beyond three times the bias specification, which is no bias step (a slip
-    burst inside the shape test's window once read as +55 deg/s, and accommodated, the
-    filter's bias followed it into a cascade of alarms: bench.diagnosis, slip draw 8)."""
+    - a ``gyro_bias_change`` (its size in deg/s, at most three times the gyro's turn-on
+      bias specification ``gyro_bias_sigma_rps``): the gyro bias's, by the size squared;
+    - a ``sustained_wheel_slip`` of one wheel (a tyre losing radius, a wheel slipping for
+      seconds): that wheel's scale's, by its tolerance ``wheel_scale_sigma`` squared (the
+      event's own size is the part of the drift the filter has not yet absorbed, not
+      what the scale moved by).
+
+    Why: the filter's model says the bias walks by 0.01 deg/s a second root and the
+    scales by 1e-5, so a 1 deg/s step or a 2 % tyre are thousands of years of walk; left to
+    that model the filter explains the headings parting by whatever is cheapest (at a
+    constant speed, and in a steady turn, Eq. 11 cannot tell the bias, the scales and the
+    track apart): the bias estimate hardly moves after a step (bench.diagnosis, a +0.61
+    deg/s step: -0.228 deg/s before and 6 s after), and the wrong calibration costs the
+    run its end point. Once the alarm has named the component (its votes against the
+    lateral accelerometer, or the step's shape), the next updates learn it. Measured on
+    bench.diagnosis' draws, end-point error: bias steps (seeds 0-11) 0.78 -> 0.19 m on
+    average, tyres (seeds 0-7) 0.39 -> 0.16 m (0.13 and 0.16 m without the fault).
+
+    Not accommodated (the caller's check and this one): a gyro that misbehaved
+    (:func:`_gyro_misbehaved`: a jump to a value, a frozen value; its "step" is its death,
+    and it may be left out), a "step" beyond three times the bias specification, which is
+    no bias step (a slip burst inside the shape test's window once read as +55 deg/s;
+    accommodated, the filter's bias followed it into a cascade of alarms: slip draw 8),
+    a transient (a slip burst, a bump: ``wheel_slip``), and a stop's gyro row (the
+    zero-velocity update applies it anyway)."""
     bound = 3.0 * params.gyro_bias_sigma_rps
     for event in new_events:
         if (
@@ -1611,6 +1621,15 @@ def _accommodated_bias_step(
             step = math.radians(event.size)
             P = P.copy()
             P[S.B_G, S.B_G] += step * step
+        elif (
+            event.cause == "sustained_wheel_slip"
+            and event.source == _HEADING_SOURCE
+            and event.end_ns is None
+            and event.component in ("left_wheel", "right_wheel")
+        ):
+            index = S.EPS_L if event.component == "left_wheel" else S.EPS_R
+            P = P.copy()
+            P[index, index] += params.wheel_scale_sigma**2
     return P
 
 

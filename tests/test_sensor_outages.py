@@ -8,7 +8,8 @@ ends in bench.diagnosis).
 - While the gyro is out, its heading follows the wheels' turn.
 - A gyro that dies in a turn (a jump to its zero-rate code) is suspended until it lives
   and agrees with the wheels again (``_gyro_suspended``).
-- A bias step the alarm names is accommodated (``_accommodated_bias_step``).
+- A bias step or a drifting wheel the alarm names is accommodated
+  (``_accommodated_change``).
 """
 
 from __future__ import annotations
@@ -145,28 +146,33 @@ def test_a_gyro_that_dies_in_a_turn_is_left_out_until_it_lives_again() -> None:
     assert abs(out[-1].pose.theta_rad - truth[-1]) < 0.03
 
 
-def test_a_bias_step_named_by_the_alarm_is_accommodated_within_the_bias_spec() -> None:
+def test_a_change_named_by_the_alarm_is_accommodated_within_the_specs() -> None:
+    from dataclasses import replace
+
     from fusion.change_detection import ChangeEvent
-    from fusion.error_model import ErrorModelParams, _accommodated_bias_step
+    from fusion.error_model import ErrorModelParams, _accommodated_change
     from fusion.models import StateIndex as S
 
     params = ErrorModelParams()
     P = np.eye(S.SIZE) * 1e-6
 
-    def event(size: float, source: str = "odometry_gyro_heading") -> ChangeEvent:
+    def step(size: float, source: str = "odometry_gyro_heading") -> ChangeEvent:
         return ChangeEvent("gyro_bias_change", source, 0, None, "", "gyro", size, "deg/s")
 
-    grown = _accommodated_bias_step(P, [event(1.2)], params)
+    def wheel(cause: str, component: str = "left_wheel") -> ChangeEvent:
+        return ChangeEvent(cause, "odometry_gyro_heading", 0, None, "", component, 2.0, "%")
+
+    grown = _accommodated_change(P, [step(1.2)], params)
     assert grown[S.B_G, S.B_G] == pytest.approx(1e-6 + math.radians(1.2) ** 2)
     assert grown[S.TH_G, S.TH_G] == P[S.TH_G, S.TH_G]  # nothing else
     # beyond 3 x the turn-on bias spec (2 deg/s) it is no bias step; a stop's gyro row
-    # is its own update; an ended event or a wheel's is not the gyro's step
-    assert _accommodated_bias_step(P, [event(55.3)], params) is P
-    assert _accommodated_bias_step(P, [event(1.2, "zero_velocity")], params) is P
-    from dataclasses import replace
-
-    assert _accommodated_bias_step(P, [replace(event(1.2), end_ns=5)], params) is P
-    wheel = ChangeEvent(
-        "sustained_wheel_slip", "odometry_gyro_heading", 0, None, "", "left_wheel", 2.0, "%"
-    )
-    assert _accommodated_bias_step(P, [wheel], params) is P
+    # is its own update; an event that ended is no news
+    assert _accommodated_change(P, [step(55.3)], params) is P
+    assert _accommodated_change(P, [step(1.2, "zero_velocity")], params) is P
+    assert _accommodated_change(P, [replace(step(1.2), end_ns=5)], params) is P
+    # a wheel named for a sustained drift: its scale, by its tolerance; a slip burst is
+    # a transient, not a change of the wheel
+    grown = _accommodated_change(P, [wheel("sustained_wheel_slip", "right_wheel")], params)
+    assert grown[S.EPS_R, S.EPS_R] == pytest.approx(1e-6 + params.wheel_scale_sigma**2)
+    assert grown[S.EPS_L, S.EPS_L] == P[S.EPS_L, S.EPS_L]
+    assert _accommodated_change(P, [wheel("wheel_slip")], params) is P
