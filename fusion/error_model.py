@@ -1072,7 +1072,9 @@ def step(
         # growing as the de-weighted gyro's (_transition_and_noise). Holding the last rate
         # instead turned the heading on as the robot went straight, or not at all as it
         # turned: bench.diagnosis' gyro that reads its zero-rate code for 1-3 s in a turn
-        # (flagged stuck by the HAL 0.5 s after it died) ended 3.5-3.9 m from the truth.
+        # (flagged stuck by the HAL 0.5 s after it died) ended 3.5-3.9 m from the truth;
+        # 2.6-3.3 m with this bridge alone, 0.27-0.55 m once such a gyro is also left out
+        # as it dies (_gyro_suspended).
         yaw_rate = (d_right - d_left) / (track * dt)
     else:
         yaw_rate = state.last_yaw_rate
