@@ -1055,8 +1055,9 @@ def step(
             open_events, ev = open_events.close(verdict.cause, frame.t_ns)
         if ev is not None:
             events.append(ev)
+    gyro_rate = (frame.yaw_rate_rps - cal.gyro_bias_rps) / (1.0 + cal.gyro_scale)
     gyro_suspended, gyro_agreeing, gyro_lived = _gyro_suspended(
-        state, frame, wheels_ok and not blind, watch, params
+        state, frame, gyro_rate, wheels_ok and not blind, watch, params
     )
     gyro_ok = (
         frame.gyro_valid
@@ -1065,7 +1066,7 @@ def step(
         and not gyro_suspended
     )
     if gyro_ok:
-        yaw_rate = (frame.yaw_rate_rps - cal.gyro_bias_rps) / (1.0 + cal.gyro_scale)
+        yaw_rate = gyro_rate
     elif wheels_ok:
         # The gyro is out (marked invalid, or left out as dead or implausible): its heading
         # follows the wheels' turn, the other witness of the yaw rate, with its variance
@@ -1487,8 +1488,9 @@ def step(
                     watch,
                     turn_regressor,
                 )
-                if not gyro_suspect(st.innovation[0]):
-                    P = _accommodated_change(P, events[reported:], params)
+                reported_now = events[reported:]
+                if reported_now and not gyro_suspect(st.innovation[0]):
+                    P = _accommodated_change(P, reported_now, params)
             elif st.source == "zero_velocity":
                 open_events, rest_alarm, rest_alarm_clear = _rest_gyro_alarm(
                     consts, st, at_rest, rest_alarm, rest_alarm_clear, open_events, events
@@ -1613,21 +1615,15 @@ def _accommodated_change(
     zero-velocity update applies it anyway)."""
     bound = 3.0 * params.gyro_bias_sigma_rps
     for event in new_events:
-        if (
-            event.cause == "gyro_bias_change"
-            and event.source == _HEADING_SOURCE
-            and event.end_ns is None
-            and event.unit == "deg/s"
-            and abs(math.radians(event.size)) <= bound
-        ):
-            step = math.radians(event.size)
+        if event.source != _HEADING_SOURCE or event.end_ns is not None:
+            continue
+        step = math.radians(event.size)
+        if event.cause == "gyro_bias_change" and event.unit == "deg/s" and abs(step) <= bound:
             P = P.copy()
             P[S.B_G, S.B_G] += step * step
-        elif (
-            event.cause == "sustained_wheel_slip"
-            and event.source == _HEADING_SOURCE
-            and event.end_ns is None
-            and event.component in ("left_wheel", "right_wheel")
+        elif event.cause == "sustained_wheel_slip" and event.component in (
+            "left_wheel",
+            "right_wheel",
         ):
             index = S.EPS_L if event.component == "left_wheel" else S.EPS_R
             P = P.copy()
@@ -1642,12 +1638,14 @@ _GYRO_READMIT_TICKS = 50
 def _gyro_suspended(
     state: FilterState,
     frame: SensorFrame,
+    gyro_rate: float,
     wheels_ok: bool,
     watch: plausibility.PlausibilityState,
     params: ErrorModelParams,
 ) -> tuple[bool, int, int]:
     """(whether the gyro stays left out, the ticks in a row it has agreed with the
-    wheels, how many of them its value moved).
+    wheels, how many of them its value moved); ``gyro_rate``: this frame's compensated
+    rate, rad/s.
 
     A gyro is suspended when Eq. 11's gate fails as it does what it never does in normal
     operation (:func:`_gyro_misbehaved`: its value jumped beyond twice the largest
@@ -1665,9 +1663,7 @@ def _gyro_suspended(
         return False, 0, 0
     if not (frame.gyro_valid and math.isfinite(frame.yaw_rate_rps) and wheels_ok):
         return True, 0, 0
-    cal = state.calibration
-    rate = (frame.yaw_rate_rps - cal.gyro_bias_rps) / (1.0 + cal.gyro_scale)
-    if abs(rate - watch.turn_rate_lp_rps) >= plausibility.GYRO_BOUND_RPS:
+    if abs(gyro_rate - watch.turn_rate_lp_rps) >= plausibility.GYRO_BOUND_RPS:
         return True, 0, 0
     moved = (
         abs(frame.yaw_rate_rps - state.gyro_raw_rps) > _FROZEN_CODES * params.gyro_resolution_rps
@@ -2831,6 +2827,19 @@ def _flagged(st: UpdateStatus, *, rejected: bool, fused: bool, deweighted: bool)
     )
 
 
+def _deweighted_heading(
+    P: Array, heading: int, nu: float, innovation_variance: float, params: ErrorModelParams
+) -> Array:
+    """A copy of P with the variance of ``heading`` (the wheels' TH_E or the gyro's TH_G)
+    grown just enough that Eq. 11's innovation nu sits on the gate: continuous in nu, so
+    that a barely-failing innovation is treated almost like a barely-passing one, and the
+    update then puts the jump into that heading."""
+    out = P.copy()
+    gate = kalman.chi2_quantile(params.gate_probability, 1)
+    out[heading, heading] += max(0.0, nu * nu / gate - innovation_variance)
+    return out
+
+
 def _heading_update(
     x: Array,
     P: Array,
@@ -2887,9 +2896,7 @@ def _heading_update(
     nu = st.innovation[0]
     rejected = st.rejected
     if rejected and wheels_ok and gyro_suspect is not None and gyro_suspect(nu):
-        P = P.copy()
-        gate = kalman.chi2_quantile(params.gate_probability, 1)
-        P[S.TH_G, S.TH_G] += max(0.0, nu * nu / gate - st.innovation_variance[0])
+        P = _deweighted_heading(P, S.TH_G, nu, st.innovation_variance[0], params)
         x, P_new, _ = kalman.update(
             x, P, z, H, R, source="odometry_gyro_heading", t_ns=t_ns, consider=consider
         )
@@ -2949,11 +2956,7 @@ def _heading_update(
         # its heading becomes as uncertain as the jump, and the update then puts the jump
         # into d_theta_e instead of into the biases.
         clear_streak = 0
-        P = P.copy()
-        # just enough that the innovation sits on the gate: continuous in nu, so that a
-        # barely-failing innovation is treated almost like a barely-passing one
-        gate = kalman.chi2_quantile(params.gate_probability, 1)
-        P[S.TH_E, S.TH_E] += max(0.0, nu * nu / gate - st.innovation_variance[0])
+        P = _deweighted_heading(P, S.TH_E, nu, st.innovation_variance[0], params)
         fused_from = (P, R)
         x, P, _ = kalman.update(
             x, P, z, H, R, source="odometry_gyro_heading", t_ns=t_ns, consider=consider
