@@ -1,6 +1,7 @@
 """The most any detector could make of a gyro bias step on the virtual robot (issue 18).
 
     python -m bench.diagnosis_ceiling --json PATH [--clean-runs N] [--draws M] [--seed S]
+                                      [--runs R] [--search-draws K]
 
 :mod:`bench.diagnosis` scores a bias step (+-(0.2-2) deg/s, onset uniform in 16-25 s of
 its drive) as detected when an alarm starts within :data:`bench.diagnosis.GRACE_S` (5 s)
@@ -39,6 +40,22 @@ oracle, so its recall and latency bound any detector's: where even the oracle mi
 target, the target is out of reach with these sensors on this drive; where it holds, the
 gap to posd's own figure is the detector's.
 
+**The searching oracle.** A detector is not told the onset or the sign: it must test
+every onset it might have missed, and a threshold that holds the false-alarm budget over
+all of them is higher than the one-window z above. :class:`SearchingOracle` keeps every
+piece of the oracle's knowledge of the calibrations but searches: at each 0.1 s it takes
+the largest |matched statistic| over the onsets of the last ``grace`` seconds (only those
+on the bench's onset grid: still generous), and fires above the level ``eta`` that
+``--clean-runs`` held-out clean runs (seeds after the ensemble's) cross at the budget (of
+100 runs over 23 min, 2 may cross). Its recall is measured, not computed: each of
+``--search-draws`` bench events is added to one held-out run's residuals
+(:func:`with_step`) and the statistic run over it. Measured here (three settings): eta
+4.0-4.35 sigma against the known onset's 2.39, recall 0.92-0.95 (400-1000 draws), median
+latency 0.2 s. So with these sensors on this drive a 95 % recall of issue 18's bias steps
+(0.2-2 deg/s) within 5 s is at the edge of what even a detector that knew every
+calibration could do; one that must learn them does worse. The latency target (1 s) is
+not limited by information.
+
 **Printed:** the noise of each witness and their combination at T = 0.5-5 s, the step the
 oracle detects with 50 % and 95 % probability at each T, and, over ``--draws`` events
 from the bench's own distribution (and over the events :mod:`bench.diagnosis` draws for
@@ -52,6 +69,9 @@ JSON::
                   "d_per_dps", "z", "b50_dps", "b95_dps"}],
      "ceiling": {"recall", "latency_median_s",
                  "bench_draws": {"runs", "expected_detected", "recall"}},
+     "searching": {"held_out_runs", "test_minutes", "runs_allowed_to_cross", "eta",
+                   "z_known_onset_at_grace", "draws", "recall", "latency_median_s",
+                   "bench_draws": {"runs", "detected"}},
      "targets": [{"name", "measured", "limit", "status"}], "wall_s"}
 """
 
@@ -222,6 +242,76 @@ def snr_per_unit_step(cov: Array, moving: Array, window_s: float) -> Array:
     return out
 
 
+def with_step(res: Residuals, onset_s: float, step_rps: float) -> Residuals:
+    """A clean run's residuals with a gyro bias step of ``step_rps`` from ``onset_s``
+    added: the gyro turns faster, so both witnesses less the gyro fall by the step per
+    second (the accelerometer's per second in motion)."""
+    i0 = int(np.searchsorted(res.t_s, onset_s))
+    after_s = np.concatenate(([0.0], res.t_s)) - onset_s
+    moved = res.moving - res.moving[i0]
+    return Residuals(
+        res.t_s,
+        res.wheels - step_rps * np.maximum(after_s, 0.0),
+        res.accel - step_rps * np.where(after_s > 0.0, moved, 0.0),
+        res.moving,
+    )
+
+
+@dataclass(frozen=True)
+class SearchingOracle:
+    """The oracle of the module doc made to search for the onset and the sign, as every
+    detector must: at each 0.1 s it takes the largest |matched statistic| over the onsets
+    of the last ``grace`` seconds on the onset grid (each onset's window ending now, the
+    accelerometer with the baseline that serves it best), and fires above ``eta``, the
+    level that the held-out clean runs cross at the alarm budget. It still knows every
+    calibration from the truth, so what it misses is out of reach for any detector."""
+
+    windows_s: tuple[float, ...]  # T on the latency grid, 0.1 .. grace
+    onsets_s: Array
+    baseline_index: NDArray[np.int64]  # [T, onset]: the accelerometer's best baseline
+    weights: Array  # [T, onset, 2]: C^-1 s / sqrt(s' C^-1 s), the unit-variance filter
+    dt: float
+
+    @classmethod
+    def build(
+        cls,
+        stats: dict[tuple[float, float], tuple[Array, Array]],
+        windows_s: Sequence[float],
+        onsets_s: Array,
+        dt: float,
+    ) -> SearchingOracle:
+        n_t, n_o = len(windows_s), len(onsets_s)
+        best = np.zeros((n_t, n_o), dtype=np.int64)
+        weights = np.zeros((n_t, n_o, 2))
+        for j, w in enumerate(windows_s):
+            d = np.array([snr_per_unit_step(*stats[(w, b)], w) for b in BASELINES_S])
+            best[j] = np.argmax(d, axis=0)
+            for i in range(n_o):
+                cov, moving = stats[(w, BASELINES_S[best[j, i]])]
+                if moving[i] > 0.0 and cov[i, 1, 1] > 0.0:
+                    s = np.array([w, moving[i]])
+                    u = np.linalg.solve(cov[i], s)
+                    weights[j, i] = u / math.sqrt(float(s @ u))
+                else:
+                    weights[j, i, 0] = 1.0 / math.sqrt(cov[i, 0, 0])
+        return cls(tuple(windows_s), onsets_s, best, weights, dt)
+
+    def statistic(self, res: Residuals) -> Array:
+        """The largest |matched statistic| at each time k x 0.1 s after the first onset
+        (k = 1 .. onsets + windows - 1), over the onsets whose window ends then."""
+        n_t, n_o = len(self.windows_s), len(self.onsets_s)
+        out = np.zeros(n_o + n_t)
+        rows = np.arange(n_o)
+        for j, w in enumerate(self.windows_s):
+            sums = [window_sums(res, self.onsets_s, w, b, self.dt) for b in BASELINES_S]
+            r_w = sums[0][0]
+            r_a = np.array([part[1] for part in sums])[self.baseline_index[j], rows]
+            lam = np.abs(self.weights[j, :, 0] * r_w + self.weights[j, :, 1] * r_a)
+            ends = rows + j + 1  # the window [t0, t0 + (j + 1) x 0.1 s] ends at k
+            np.maximum.at(out, ends, lam)
+        return out
+
+
 def threshold(window_s: float, rate_per_min: float = ALARM_RATE_PER_MIN) -> float:
     """One-sided z at alpha = rate x T / 60 s (the whole budget on windows of T)."""
     return float(norm.isf(rate_per_min * window_s / 60.0))
@@ -241,10 +331,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--clean-runs", type=int, default=100, help="clean runs (100)")
     parser.add_argument("--draws", type=int, default=4000, help="events drawn (4000)")
     parser.add_argument("--runs", type=int, default=20, help="bench.diagnosis's --runs (20)")
+    parser.add_argument(
+        "--search-draws", type=int, default=400, help="events for the searching oracle (400)"
+    )
     parser.add_argument("--seed", type=int, default=1000, help="first clean seed (1000)")
     args = parser.parse_args(argv)
-    if args.clean_runs < 10 or args.draws < 1 or args.runs < 1:
-        parser.error("--clean-runs must be >= 10, --draws and --runs >= 1")
+    if args.clean_runs < 10 or args.draws < 1 or args.runs < 1 or args.search_draws < 1:
+        parser.error("--clean-runs must be >= 10, --draws, --runs and --search-draws >= 1")
     started = time.perf_counter()
     grace = diagnosis.GRACE_S["gyro_bias_step"]
     lo, hi = diagnosis.INJECT_WINDOW_S
@@ -307,6 +400,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         bench_p.append(oracle(event.size, event.start_s)[0])
     recall = float(np.mean(p_all))
     latency_median = float(np.median(latencies))
+    searching = search_ceiling(args, stats, latency_grid, onsets, grace)
     report: dict[str, Any] = {
         "clean_runs": args.clean_runs,
         "seed": args.seed,
@@ -323,6 +417,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                 "recall": float(np.mean(bench_p)),
             },
         },
+        "searching": searching,
     }
     report["targets"] = [
         {
@@ -341,12 +436,87 @@ def main(argv: Sequence[str] | None = None) -> int:
                 else "missed"
             ),
         },
+        {
+            "name": "searching oracle recall within the grace window",
+            "measured": searching["recall"],
+            "limit": diagnosis.RECALL_TARGET,
+            "status": "held" if searching["recall"] >= diagnosis.RECALL_TARGET else "missed",
+        },
+        {
+            "name": "searching oracle median latency s",
+            "measured": searching["latency_median_s"],
+            "limit": diagnosis.LATENCY_TARGET_S["gyro_bias_step"],
+            "status": (
+                "held"
+                if searching["latency_median_s"] <= diagnosis.LATENCY_TARGET_S["gyro_bias_step"]
+                else "missed"
+            ),
+        },
     ]
     report["wall_s"] = time.perf_counter() - started
     print_report(report)
     Path(args.json).write_text(json.dumps(report, indent=1) + "\n")
     print(f"wrote {args.json} ({report['wall_s']:.0f} s)")
     return 0
+
+
+def search_ceiling(
+    args: argparse.Namespace,
+    stats: dict[tuple[float, float], tuple[Array, Array]],
+    latency_grid: Array,
+    onsets: Array,
+    grace: float,
+) -> dict[str, Any]:
+    """The :class:`SearchingOracle`'s threshold from ``--clean-runs`` held-out clean runs
+    (seeds after the ensemble's) and its recall and median latency over ``--search-draws``
+    of the bench's events, each added to one of those runs (in turn), and over the
+    bench's own first ``--runs`` draws."""
+    params, scenario = _backend_params()
+    dt = params.timing.dt_s
+    oracle = SearchingOracle.build(stats, latency_grid.tolist(), onsets, dt)
+    held_out = [
+        clean_residuals(params, scenario, args.seed + args.clean_runs + r)
+        for r in range(args.clean_runs)
+    ]
+    maxima = np.sort([float(np.max(oracle.statistic(res))) for res in held_out])[::-1]
+    minutes = args.clean_runs * (onsets[-1] + grace - onsets[0]) / 60.0
+    allowed = int(ALARM_RATE_PER_MIN * minutes)  # runs that may cross: the budget
+    eta = float(maxima[allowed])
+    times = onsets[0] + ONSET_STEP_S * np.arange(len(onsets) + len(latency_grid))
+
+    def first_alarm(onset_s: float, step_dps: float, k: int) -> float | None:
+        res = with_step(held_out[k % len(held_out)], onset_s, math.radians(step_dps))
+        stat = oracle.statistic(res)
+        after = (times > onset_s + 1e-9) & (times <= onset_s + grace + 1e-9)
+        hits = np.flatnonzero(after & (stat > eta))
+        return float(times[hits[0]] - onset_s) if hits.size else None
+
+    rng = np.random.default_rng(args.seed + 1)
+    found = []
+    for k in range(args.search_draws):
+        event = diagnosis.draw_event("gyro_bias_step", rng)
+        assert event is not None
+        found.append(first_alarm(event.start_s, event.size, k))
+    bench_found = []
+    for r in range(args.runs):
+        event = diagnosis.draw_event("gyro_bias_step", diagnosis.case_rng("gyro_bias_step", r))
+        assert event is not None
+        bench_found.append(first_alarm(event.start_s, event.size, r))
+    latencies = [x for x in found if x is not None]
+    return {
+        "held_out_runs": args.clean_runs,
+        "test_minutes": minutes,
+        "runs_allowed_to_cross": allowed,
+        "eta": eta,
+        "z_known_onset_at_grace": threshold(grace),
+        "draws": args.search_draws,
+        "recall": len(latencies) / max(1, len(found)),
+        "latency_median_s": float(np.median(latencies)) if latencies else math.inf,
+        "bench_draws": {
+            "runs": args.runs,
+            "detected": sum(x is not None for x in bench_found),
+        },
+    }
 
 
 def print_report(report: dict[str, Any], out: Any = sys.stdout) -> None:
@@ -374,6 +544,16 @@ def print_report(report: dict[str, Any], out: Any = sys.stdout) -> None:
         f"oracle recall {c['recall']:.3f} over {report['draws']} draws "
         f"({b['expected_detected']:.1f} of bench.diagnosis's {b['runs']} draws), "
         f"median latency {c['latency_median_s']:.1f} s",
+        file=out,
+    )
+    q = report["searching"]
+    print(
+        f"searching oracle (onset and sign unknown, the last {report['grace_s']:g} s of "
+        f"onsets): threshold {q['eta']:.2f} sigma from {q['held_out_runs']} held-out clean "
+        f"runs ({q['runs_allowed_to_cross']} of them may cross in {q['test_minutes']:.1f} "
+        f"min; known onset: {q['z_known_onset_at_grace']:.2f}); recall {q['recall']:.3f} "
+        f"over {q['draws']} draws ({q['bench_draws']['detected']} of bench.diagnosis's "
+        f"{q['bench_draws']['runs']}), median latency {q['latency_median_s']:.1f} s",
         file=out,
     )
     for t in report["targets"]:

@@ -463,7 +463,18 @@ def test_the_bias_step_oracle_sees_noise_grow_with_the_window(
     out = tmp_path / "ceiling.json"
     assert (
         diagnosis_ceiling.main(
-            ["--json", str(out), "--clean-runs", "12", "--draws", "200", "--runs", "3"]
+            [
+                "--json",
+                str(out),
+                "--clean-runs",
+                "12",
+                "--draws",
+                "200",
+                "--runs",
+                "3",
+                "--search-draws",
+                "30",
+            ]
         )
         == 0
     )
@@ -480,6 +491,13 @@ def test_the_bias_step_oracle_sees_noise_grow_with_the_window(
     assert ceiling["bench_draws"]["runs"] == 3
     draws = ceiling["bench_draws"]
     assert math.isclose(draws["recall"], draws["expected_detected"] / 3)
+    # the oracle that must search for the onset and the sign needs a higher threshold than
+    # the one told the onset, and its recall is a fraction of the draws it was given
+    searching = report["searching"]
+    assert searching["eta"] > searching["z_known_onset_at_grace"]
+    assert searching["draws"] == 30 and 0.0 <= searching["recall"] <= 1.0
+    assert 0 <= searching["bench_draws"]["detected"] <= 3
+    assert searching["latency_median_s"] >= 0.1
 
 
 @pytest.mark.parametrize("rows", [1, 2])
