@@ -54,7 +54,14 @@ on the bench's onset grid: still generous), and fires above the level ``eta`` th
 latency 0.2 s. So with these sensors on this drive a 95 % recall of issue 18's bias steps
 (0.2-2 deg/s) within 5 s is at the edge of what even a detector that knew every
 calibration could do; one that must learn them does worse. The latency target (1 s) is
-not limited by information.
+not limited by information. The bench scores a cause over all draws (a missed step is
+not named), so "named right" is at most the recall. The oracle also names the cause as
+the accelerometer tells it (:meth:`SearchingOracle.names_gyro`: did R_a move with R_w,
+as a gyro step moves both, or stay, as a wheel's fault leaves it, over at least
+``NAME_AFTER_S`` after the known onset): 0.85-0.87 of all draws, the same when it waits
+2 or 3 s (the accelerometer's bias walk grows as its noise averages down). That is not a
+ceiling of naming (a step's shape, a change of speed and the next stop tell more), but
+it says the lateral accelerometer alone cannot name 95 % of these steps.
 
 **Printed:** the noise of each witness and their combination at T = 0.5-5 s, the step the
 oracle detects with 50 % and 95 % probability at each T, and, over ``--draws`` events
@@ -70,8 +77,8 @@ JSON::
      "ceiling": {"recall", "latency_median_s",
                  "bench_draws": {"runs", "expected_detected", "recall"}},
      "searching": {"held_out_runs", "test_minutes", "runs_allowed_to_cross", "eta",
-                   "z_known_onset_at_grace", "draws", "recall", "latency_median_s",
-                   "bench_draws": {"runs", "detected"}},
+                   "z_known_onset_at_grace", "draws", "recall", "cause_right",
+                   "latency_median_s", "bench_draws": {"runs", "detected", "cause_right"}},
      "targets": [{"name", "measured", "limit", "status"}], "wall_s"}
 """
 
@@ -104,6 +111,9 @@ BASELINES_S = (1.0, 2.0, 4.0, 8.0)
 """how far back the oracle may take the accelerometer's bias from (it takes the best)"""
 ONSET_STEP_S = 0.1
 """onsets on a 0.1 s grid over the bench's injection window"""
+NAME_AFTER_S = 1.0
+"""the searching oracle names the cause from at least this much data after the onset
+(issue 18's latency target for a bias step: a detector may wait that long to name it)"""
 
 
 @dataclass(frozen=True)
@@ -296,6 +306,21 @@ class SearchingOracle:
                     weights[j, i, 0] = 1.0 / math.sqrt(cov[i, 0, 0])
         return cls(tuple(windows_s), onsets_s, best, weights, dt)
 
+    def names_gyro(self, res: Residuals, onset_s: float, window_s: float) -> bool:
+        """Whether the accelerometer names the gyro over [onset, onset + window]: a gyro
+        step moves R_a as it moves R_w (by the step times the time in motion), a wheel's
+        fault leaves R_a where it was; the step is read off R_w (the wheels' residual is
+        the more precise), and the nearer hypothesis wins."""
+        i = int(np.clip(np.searchsorted(self.onsets_s, onset_s), 0, len(self.onsets_s) - 1))
+        j = int(np.clip(round(window_s / ONSET_STEP_S) - 1, 0, len(self.windows_s) - 1))
+        baseline = BASELINES_S[int(self.baseline_index[j, i])]
+        r_w, r_a, moving = window_sums(
+            res, np.array([onset_s]), self.windows_s[j], baseline, self.dt
+        )
+        step_rps = -float(r_w[0]) / self.windows_s[j]
+        gyro_shift = -step_rps * float(moving[0])
+        return abs(float(r_a[0]) - gyro_shift) < abs(float(r_a[0]))
+
     def statistic(self, res: Residuals) -> Array:
         """The largest |matched statistic| at each time k x 0.1 s after the first onset
         (k = 1 .. onsets + windows - 1), over the onsets whose window ends then."""
@@ -443,6 +468,12 @@ def main(argv: Sequence[str] | None = None) -> int:
             "status": "held" if searching["recall"] >= diagnosis.RECALL_TARGET else "missed",
         },
         {
+            "name": "searching oracle cause named right",
+            "measured": searching["cause_right"],
+            "limit": diagnosis.RECALL_TARGET,
+            "status": "held" if searching["cause_right"] >= diagnosis.RECALL_TARGET else "missed",
+        },
+        {
             "name": "searching oracle median latency s",
             "measured": searching["latency_median_s"],
             "limit": diagnosis.LATENCY_TARGET_S["gyro_bias_step"],
@@ -484,12 +515,17 @@ def search_ceiling(
     eta = float(maxima[allowed])
     times = onsets[0] + ONSET_STEP_S * np.arange(len(onsets) + len(latency_grid))
 
-    def first_alarm(onset_s: float, step_dps: float, k: int) -> float | None:
+    def first_alarm(onset_s: float, step_dps: float, k: int) -> tuple[float | None, bool]:
+        """(latency or None, whether the cause is named the gyro: at the alarm, or at
+        NAME_AFTER_S after the onset if the alarm came sooner)."""
         res = with_step(held_out[k % len(held_out)], onset_s, math.radians(step_dps))
         stat = oracle.statistic(res)
         after = (times > onset_s + 1e-9) & (times <= onset_s + grace + 1e-9)
         hits = np.flatnonzero(after & (stat > eta))
-        return float(times[hits[0]] - onset_s) if hits.size else None
+        if not hits.size:
+            return None, False
+        latency = float(times[hits[0]] - onset_s)
+        return latency, oracle.names_gyro(res, onset_s, max(latency, NAME_AFTER_S))
 
     rng = np.random.default_rng(args.seed + 1)
     found = []
@@ -502,7 +538,7 @@ def search_ceiling(
         event = diagnosis.draw_event("gyro_bias_step", diagnosis.case_rng("gyro_bias_step", r))
         assert event is not None
         bench_found.append(first_alarm(event.start_s, event.size, r))
-    latencies = [x for x in found if x is not None]
+    latencies = [x for x, _ in found if x is not None]
     return {
         "held_out_runs": args.clean_runs,
         "test_minutes": minutes,
@@ -511,10 +547,12 @@ def search_ceiling(
         "z_known_onset_at_grace": threshold(grace),
         "draws": args.search_draws,
         "recall": len(latencies) / max(1, len(found)),
+        "cause_right": sum(named for _, named in found) / max(1, len(found)),
         "latency_median_s": float(np.median(latencies)) if latencies else math.inf,
         "bench_draws": {
             "runs": args.runs,
-            "detected": sum(x is not None for x in bench_found),
+            "detected": sum(x is not None for x, _ in bench_found),
+            "cause_right": sum(named for _, named in bench_found),
         },
     }
 
@@ -553,7 +591,10 @@ def print_report(report: dict[str, Any], out: Any = sys.stdout) -> None:
         f"runs ({q['runs_allowed_to_cross']} of them may cross in {q['test_minutes']:.1f} "
         f"min; known onset: {q['z_known_onset_at_grace']:.2f}); recall {q['recall']:.3f} "
         f"over {q['draws']} draws ({q['bench_draws']['detected']} of bench.diagnosis's "
-        f"{q['bench_draws']['runs']}), median latency {q['latency_median_s']:.1f} s",
+        f"{q['bench_draws']['runs']}), median latency {q['latency_median_s']:.1f} s; "
+        f"named the gyro (by the accelerometer, over at least {NAME_AFTER_S:g} s): "
+        f"{q['cause_right']:.3f} of all draws ({q['bench_draws']['cause_right']} of "
+        f"{q['bench_draws']['runs']})",
         file=out,
     )
     for t in report["targets"]:

@@ -496,6 +496,7 @@ def test_the_bias_step_oracle_sees_noise_grow_with_the_window(
     searching = report["searching"]
     assert searching["eta"] > searching["z_known_onset_at_grace"]
     assert searching["draws"] == 30 and 0.0 <= searching["recall"] <= 1.0
+    assert 0.0 <= searching["cause_right"] <= searching["recall"]  # a missed step is unnamed
     assert 0 <= searching["bench_draws"]["detected"] <= 3
     assert searching["latency_median_s"] >= 0.1
 
