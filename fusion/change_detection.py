@@ -89,6 +89,7 @@ class ChangeEvent:
         bump, a small counter jump), ``encoder_stopped`` (a wheel reads no motion while
         the other and the gyro move), ``sustained_wheel_slip`` (CUSUM: a tyre losing
         radius, a wheel slipping for long), ``gyro_bias_change``, ``gyro_frozen``,
+        ``gyro_suspended`` (the gyro left out of the fusion after it misbehaved),
         ``zero_velocity`` (the robot stands still), ``wheels_invalid``, ...
     source: the aid whose innovations showed it.
     detail: what happened in words: the component, the size, the evidence (which

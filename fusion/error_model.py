@@ -1059,6 +1059,10 @@ def step(
     gyro_suspended, gyro_agreeing, gyro_lived = _gyro_suspended(
         state, frame, gyro_rate, wheels_ok and not blind, watch, params
     )
+    if state.gyro_suspended and not gyro_suspended:  # readmitted
+        open_events, ev = open_events.close(_GYRO_SUSPENDED, frame.t_ns)
+        if ev is not None:
+            events.append(ev)
     gyro_ok = (
         frame.gyro_valid
         and math.isfinite(frame.yaw_rate_rps)
@@ -1421,6 +1425,20 @@ def step(
                 and gyro_suspect(st.innovation[0])
             ):
                 # (Eq. 11 put the jump into its heading)
+                if not gyro_suspended:
+                    open_events, ev = open_events.open(
+                        _GYRO_SUSPENDED,
+                        "gyro",
+                        st.t_ns,
+                        "the gyro is left out of the fusion: Eq. 11's gate rejected the "
+                        f"update (NIS {st.nis:.1f}) as the gyro did what it never did in "
+                        "normal operation (see the gyro_bias_change alarm); its heading "
+                        "follows the wheels' turn until it has agreed with them for "
+                        f"{_GYRO_READMIT_TICKS * dt:.1f} s with its value moving",
+                        "gyro",
+                    )
+                    if ev is not None:
+                        events.append(ev)
                 gyro_suspended, gyro_agreeing, gyro_lived = True, 0, 0
             if st.source == "odometry_gyro_heading":
                 learn = (
@@ -1633,6 +1651,8 @@ def _accommodated_change(
 
 _GYRO_READMIT_TICKS = 50
 """ticks (0.5 s) a suspended gyro must live and agree with the wheels to be fused again"""
+_GYRO_SUSPENDED = "gyro_suspended"
+"""the change event that lasts while the gyro is suspended (:func:`_gyro_suspended`)"""
 
 
 def _gyro_suspended(

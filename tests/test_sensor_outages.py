@@ -7,7 +7,8 @@ ends in bench.diagnosis).
   stands in a pivot about it is not.
 - While the gyro is out, its heading follows the wheels' turn.
 - A gyro that dies in a turn (a jump to its zero-rate code) is suspended until it lives
-  and agrees with the wheels again (``_gyro_suspended``).
+  and agrees with the wheels again (``_gyro_suspended``), a ``gyro_suspended`` event
+  lasting as long.
 - A bias step or a drifting wheel the alarm names is accommodated
   (``_accommodated_change``).
 """
@@ -144,6 +145,17 @@ def test_a_gyro_that_dies_in_a_turn_is_left_out_until_it_lives_again() -> None:
     # alive again, it is fused again (Eq. 11 resumes) and the heading holds
     assert any(st.source == "odometry_gyro_heading" for o in out[1300:] for st in o.statuses)
     assert abs(out[-1].pose.theta_rad - truth[-1]) < 0.03
+    # /diagnostics says so: the suspension opens as the gyro dies and ends once it has
+    # lived and agreed with the wheels again (after 12.5 s, within about a second)
+    (opened,) = _opened(out, "gyro_suspended")
+    assert opened[1] == "gyro" and 11.0 <= (opened[0] + 1) * DT <= 11.2
+    ended = [
+        (k + 1) * DT
+        for k, o in enumerate(out)
+        for ev in o.events
+        if ev.cause == "gyro_suspended" and ev.end_ns is not None
+    ]
+    assert len(ended) == 1 and 12.5 < ended[0] <= 13.5, ended
 
 
 def test_a_change_named_by_the_alarm_is_accommodated_within_the_specs() -> None:
