@@ -63,11 +63,27 @@ as a gyro step moves both, or stay, as a wheel's fault leaves it, over at least
 ceiling of naming (a step's shape, a change of speed and the next stop tell more), but
 it says the lateral accelerometer alone cannot name 95 % of these steps.
 
+**The learning oracle** (``searching_learnt``) is the searching oracle with the wheels'
+witness as a detector must calibrate it (:class:`LearntWheels`): nominal radii and track,
+the raw gyro, and the wheels-minus-gyro rate's deterministic part fitted on
+:data:`LEARNT_REGRESSORS` by least squares over the drive's motion before each onset
+only (the accelerometer as before). Its covariance, threshold and recall are measured as
+the searching oracle's. Measured here: recall 0.83 (400 draws; 0.76 over 1000 at seed
+3000), named right 0.78 (0.73), median latency 0.19-0.20 s; of bench.diagnosis's first
+40 draws it detects 35 (34), as many as posd's own alarm (35), and names 34 (32; posd
+29). It is no bound (posd's filter calibrates better than a least-squares fit of the
+past: it also has the accelerometer and forgets), but it shows where the information
+goes: a step the truth-calibrated oracle catches, one that must learn the calibration
+from the drive before it confuses with that calibration (a turn's track and slip,
+learnt in one turn, extrapolated to the next). Its latency, where it detects, is as
+short as the oracle's: the latency target is the detector's.
+
 **Printed:** the noise of each witness and their combination at T = 0.5-5 s, the step the
 oracle detects with 50 % and 95 % probability at each T, and, over ``--draws`` events
 from the bench's own distribution (and over the events :mod:`bench.diagnosis` draws for
 its ``--runs``), the oracle's recall within the grace window and its median latency
-(the T at which its detection probability reaches one half), against issue 18's targets.
+(the T at which its detection probability reaches one half), against issue 18's targets;
+then the searching and the learning oracles' thresholds, recall, naming and latency.
 
 JSON::
 
@@ -79,6 +95,7 @@ JSON::
      "searching": {"held_out_runs", "test_minutes", "runs_allowed_to_cross", "eta",
                    "z_known_onset_at_grace", "draws", "recall", "cause_right",
                    "latency_median_s", "bench_draws": {"runs", "detected", "cause_right"}},
+     "searching_learnt": {the same keys},
      "targets": [{"name", "measured", "limit", "status"}], "wall_s"}
 """
 
@@ -90,7 +107,8 @@ import math
 import sys
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from functools import cached_property
 from pathlib import Path
 from typing import Any
 
@@ -125,6 +143,64 @@ class Residuals:
     wheels: Array  # sum of (omega_wheels - omega_gyro) dt (true radii and track), rad
     accel: Array  # sum of ((a_y - L domega) / v - omega_gyro) dt where v > MIN_SPEED_MPS, rad
     moving: Array  # time with v > MIN_SPEED_MPS (the samples the accelerometer's sum holds), s
+    learnt: LearntWheels | None = None  # the wheels as a detector calibrates them, if asked
+
+
+LEARNT_REGRESSORS = ("1", "omega", "v", "v^2 omega", "v^3 omega |omega|")
+"""what a detector can calibrate the wheels-minus-gyro rate on, from its own sensors: the
+gyro's bias, the track and gyro scale errors (x omega), the radii's difference (x v), the
+load transfer's slip (x v a_y, v a_y |a_y|, a_y = v omega)"""
+
+
+@dataclass(frozen=True)
+class LearntWheels:
+    """The wheels' witness as a detector must calibrate it: nominal radii and track, the
+    raw gyro, and the deterministic part (:data:`LEARNT_REGRESSORS`) fitted by least
+    squares on the run's motion *before* each onset only, as a detector that learns
+    online has it then (the oracle's own fit uses the truth and the whole run). Prefix
+    sums make each onset's fit and window a few array reads."""
+
+    t_s: Array
+    omega_wheels: Array  # (d_right - d_left) / (track dt), nominal radii and track, rad/s
+    gyro: Array  # the raw gyro rate, rad/s
+    speed: Array  # the wheels' mean speed, nominal radii, m/s
+    fit: Mask  # the samples in motion, which the fits use
+    dt: float
+    _fits: dict[bytes, Array] = field(default_factory=dict, compare=False, repr=False)
+
+    def with_step(self, onset_s: float, step_rps: float) -> LearntWheels:
+        gyro = self.gyro + np.where(self.t_s > onset_s, step_rps, 0.0)
+        return LearntWheels(self.t_s, self.omega_wheels, gyro, self.speed, self.fit, self.dt)
+
+    @cached_property
+    def _prefix(self) -> tuple[Array, Array, Array, Array]:
+        """Prefix sums (element k: over the first k samples) of the fit's normal equations
+        (phi phi', phi y over the samples in motion) and of y dt and phi dt."""
+        y = self.omega_wheels - self.gyro
+        v, w = self.speed, self.gyro
+        phi = np.column_stack((np.ones_like(w), w, v, v * v * w, v**3 * w * np.abs(w)))
+        m = self.fit[:, None]
+        n = len(LEARNT_REGRESSORS)
+        gram = np.concatenate(
+            (np.zeros((1, n, n)), np.cumsum((phi * m)[:, :, None] * phi[:, None, :], axis=0))
+        )
+        cross = np.concatenate((np.zeros((1, n)), np.cumsum(phi * m * y[:, None], axis=0)))
+        y_sum = np.concatenate(([0.0], np.cumsum(y) * self.dt))
+        phi_sum = np.concatenate((np.zeros((1, n)), np.cumsum(phi, axis=0) * self.dt))
+        return gram, cross, y_sum, phi_sum
+
+    def window_sums(self, onsets_s: Array, window_s: float) -> Array:
+        """R_w over [t0, t0 + T] for each onset t0 with the fit of the samples before t0."""
+        gram, cross, y_sum, phi_sum = self._prefix
+        i0 = np.searchsorted(self.t_s, onsets_s)
+        i1 = np.searchsorted(self.t_s, onsets_s + window_s)
+        key = onsets_s.tobytes()
+        theta = self._fits.get(key)
+        if theta is None:  # (each onset's fit serves every window and baseline)
+            theta = np.einsum("kij,kj->ki", np.linalg.pinv(gram[i0], rcond=1e-10), cross[i0])
+            self._fits[key] = theta
+        out: Array = (y_sum[i1] - y_sum[i0]) - np.sum((phi_sum[i1] - phi_sum[i0]) * theta, axis=1)
+        return out
 
 
 def _backend_params() -> Any:
@@ -144,8 +220,9 @@ def _fit_out(y: Array, regressors: Sequence[Array], mask: Mask) -> Array:
     return out
 
 
-def clean_residuals(params: Any, scenario: Any, seed: int) -> Residuals:
-    """One clean run of the bench's drive and its residuals (truth-calibrated)."""
+def clean_residuals(params: Any, scenario: Any, seed: int, learnt: bool = False) -> Residuals:
+    """One clean run of the bench's drive and its residuals (truth-calibrated; with
+    ``learnt`` the wheels' as a detector calibrates them, :class:`LearntWheels`)."""
     from hal.virtual.simulator import frames_from_run, simulate
 
     run = simulate(params, scenario, seed)
@@ -187,7 +264,24 @@ def clean_residuals(params: Any, scenario: Any, seed: int) -> Residuals:
         out: Array = np.concatenate(([0.0], np.cumsum(x) * dt))
         return out
 
-    return Residuals(t_s, summed(wheels), summed(accel), summed(moving.astype(np.float64)))
+    learnt_wheels = None
+    if learnt:
+        raw_left = np.array([f.d_left_m for f in frames])
+        raw_right = np.array([f.d_right_m for f in frames])
+        raw_gyro = np.array([f.yaw_rate_rps for f in frames])
+        nominal_track = params.geometry.track_nominal_m
+        wheel_speed = 0.5 * (raw_left + raw_right) / dt
+        learnt_wheels = LearntWheels(
+            t_s,
+            (raw_right - raw_left) / (nominal_track * dt),
+            raw_gyro,
+            wheel_speed,
+            np.abs(wheel_speed) > 0.05,
+            dt,
+        )
+    return Residuals(
+        t_s, summed(wheels), summed(accel), summed(moving.astype(np.float64)), learnt_wheels
+    )
 
 
 def window_sums(
@@ -204,7 +298,7 @@ def window_sums(
     i0 = np.searchsorted(res.t_s, onsets_s)
     i1 = np.searchsorted(res.t_s, onsets_s + window_s)
     ib = np.searchsorted(res.t_s, onsets_s - baseline_s)
-    r_w = cw[i1] - cw[i0]
+    r_w = cw[i1] - cw[i0] if res.learnt is None else res.learnt.window_sums(onsets_s, window_s)
     moving = cm[i1] - cm[i0]
     before = np.maximum(cm[i0] - cm[ib], dt)
     r_a = (ca[i1] - ca[i0]) - (ca[i0] - ca[ib]) / before * moving
@@ -212,7 +306,11 @@ def window_sums(
 
 
 def ensemble(
-    clean_runs: int, seed: int, onsets_s: Array, windows_s: Sequence[float]
+    clean_runs: int,
+    seed: int,
+    onsets_s: Array,
+    windows_s: Sequence[float],
+    learnt: bool = False,
 ) -> dict[tuple[float, float], tuple[Array, Array]]:
     """Per window T and baseline: (C, m) with C[t0] the 2x2 covariance of (R_w, R_a)
     over the clean runs at each onset (zero mean: a clean run has no step) and m[t0] the
@@ -222,7 +320,7 @@ def ensemble(
     keys = [(w, b) for w in windows_s for b in BASELINES_S]
     sums: dict[tuple[float, float], list[tuple[Array, Array, Array]]] = {k: [] for k in keys}
     for r in range(clean_runs):
-        res = clean_residuals(params, scenario, seed + r)
+        res = clean_residuals(params, scenario, seed + r, learnt)
         for w, b in keys:
             sums[(w, b)].append(window_sums(res, onsets_s, w, b, dt))
     out: dict[tuple[float, float], tuple[Array, Array]] = {}
@@ -264,6 +362,7 @@ def with_step(res: Residuals, onset_s: float, step_rps: float) -> Residuals:
         res.wheels - step_rps * np.maximum(after_s, 0.0),
         res.accel - step_rps * np.where(after_s > 0.0, moved, 0.0),
         res.moving,
+        None if res.learnt is None else res.learnt.with_step(onset_s, step_rps),
     )
 
 
@@ -426,6 +525,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     recall = float(np.mean(p_all))
     latency_median = float(np.median(latencies))
     searching = search_ceiling(args, stats, latency_grid, onsets, grace)
+    learnt_stats = ensemble(args.clean_runs, args.seed, onsets, latency_grid.tolist(), True)
+    learning = search_ceiling(args, learnt_stats, latency_grid, onsets, grace, True)
     report: dict[str, Any] = {
         "clean_runs": args.clean_runs,
         "seed": args.seed,
@@ -443,6 +544,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             },
         },
         "searching": searching,
+        "searching_learnt": learning,
     }
     report["targets"] = [
         {
@@ -461,29 +563,27 @@ def main(argv: Sequence[str] | None = None) -> int:
                 else "missed"
             ),
         },
-        {
-            "name": "searching oracle recall within the grace window",
-            "measured": searching["recall"],
-            "limit": diagnosis.RECALL_TARGET,
-            "status": "held" if searching["recall"] >= diagnosis.RECALL_TARGET else "missed",
-        },
-        {
-            "name": "searching oracle cause named right",
-            "measured": searching["cause_right"],
-            "limit": diagnosis.RECALL_TARGET,
-            "status": "held" if searching["cause_right"] >= diagnosis.RECALL_TARGET else "missed",
-        },
-        {
-            "name": "searching oracle median latency s",
-            "measured": searching["latency_median_s"],
-            "limit": diagnosis.LATENCY_TARGET_S["gyro_bias_step"],
-            "status": (
-                "held"
-                if searching["latency_median_s"] <= diagnosis.LATENCY_TARGET_S["gyro_bias_step"]
-                else "missed"
-            ),
-        },
     ]
+    for name, found in (("searching oracle", searching), ("learning oracle", learning)):
+        for what, value, limit, above in (
+            ("recall within the grace window", found["recall"], diagnosis.RECALL_TARGET, True),
+            ("cause named right", found["cause_right"], diagnosis.RECALL_TARGET, True),
+            (
+                "median latency s",
+                found["latency_median_s"],
+                diagnosis.LATENCY_TARGET_S["gyro_bias_step"],
+                False,
+            ),
+        ):
+            held = value >= limit if above else value <= limit
+            report["targets"].append(
+                {
+                    "name": f"{name} {what}",
+                    "measured": value,
+                    "limit": limit,
+                    "status": "held" if held else "missed",
+                }
+            )
     report["wall_s"] = time.perf_counter() - started
     print_report(report)
     Path(args.json).write_text(json.dumps(report, indent=1) + "\n")
@@ -497,6 +597,7 @@ def search_ceiling(
     latency_grid: Array,
     onsets: Array,
     grace: float,
+    learnt: bool = False,
 ) -> dict[str, Any]:
     """The :class:`SearchingOracle`'s threshold from ``--clean-runs`` held-out clean runs
     (seeds after the ensemble's) and its recall and median latency over ``--search-draws``
@@ -506,7 +607,7 @@ def search_ceiling(
     dt = params.timing.dt_s
     oracle = SearchingOracle.build(stats, latency_grid.tolist(), onsets, dt)
     held_out = [
-        clean_residuals(params, scenario, args.seed + args.clean_runs + r)
+        clean_residuals(params, scenario, args.seed + args.clean_runs + r, learnt)
         for r in range(args.clean_runs)
     ]
     maxima = np.sort([float(np.max(oracle.statistic(res))) for res in held_out])[::-1]
@@ -584,19 +685,23 @@ def print_report(report: dict[str, Any], out: Any = sys.stdout) -> None:
         f"median latency {c['latency_median_s']:.1f} s",
         file=out,
     )
-    q = report["searching"]
-    print(
-        f"searching oracle (onset and sign unknown, the last {report['grace_s']:g} s of "
-        f"onsets): threshold {q['eta']:.2f} sigma from {q['held_out_runs']} held-out clean "
-        f"runs ({q['runs_allowed_to_cross']} of them may cross in {q['test_minutes']:.1f} "
-        f"min; known onset: {q['z_known_onset_at_grace']:.2f}); recall {q['recall']:.3f} "
-        f"over {q['draws']} draws ({q['bench_draws']['detected']} of bench.diagnosis's "
-        f"{q['bench_draws']['runs']}), median latency {q['latency_median_s']:.1f} s; "
-        f"named the gyro (by the accelerometer, over at least {NAME_AFTER_S:g} s): "
-        f"{q['cause_right']:.3f} of all draws ({q['bench_draws']['cause_right']} of "
-        f"{q['bench_draws']['runs']})",
-        file=out,
-    )
+    for key, which in (
+        ("searching", "searching oracle (onset and sign unknown"),
+        ("searching_learnt", "learning oracle (the same, the wheels calibrated before the onset"),
+    ):
+        q = report[key]
+        print(
+            f"{which}, the last {report['grace_s']:g} s of onsets): threshold {q['eta']:.2f} "
+            f"sigma from {q['held_out_runs']} held-out clean runs "
+            f"({q['runs_allowed_to_cross']} of them may cross in {q['test_minutes']:.1f} min; "
+            f"known onset: {q['z_known_onset_at_grace']:.2f}); recall {q['recall']:.3f} over "
+            f"{q['draws']} draws ({q['bench_draws']['detected']} of bench.diagnosis's "
+            f"{q['bench_draws']['runs']}), median latency {q['latency_median_s']:.1f} s; "
+            f"named the gyro (by the accelerometer, over at least {NAME_AFTER_S:g} s): "
+            f"{q['cause_right']:.3f} of all draws ({q['bench_draws']['cause_right']} of "
+            f"{q['bench_draws']['runs']})",
+            file=out,
+        )
     for t in report["targets"]:
         print(
             f"  [{t['status'].upper():6s}] {t['name']}: {t['measured']:.3f} (limit {t['limit']})",

@@ -499,6 +499,15 @@ def test_the_bias_step_oracle_sees_noise_grow_with_the_window(
     assert 0.0 <= searching["cause_right"] <= searching["recall"]  # a missed step is unnamed
     assert 0 <= searching["bench_draws"]["detected"] <= 3
     assert searching["latency_median_s"] >= 0.1
+    # the same oracle with the wheels calibrated as a detector must: from the drive
+    # before each onset
+    learning = report["searching_learnt"]
+    assert learning["eta"] > learning["z_known_onset_at_grace"]
+    assert 0.0 <= learning["cause_right"] <= learning["recall"] <= 1.0
+    assert {t["name"] for t in report["targets"]} >= {
+        "learning oracle recall within the grace window",
+        "learning oracle median latency s",
+    }
 
 
 @pytest.mark.parametrize("rows", [1, 2])
