@@ -1417,6 +1417,7 @@ def step(
             signature,
             gyro_suspect,
         )
+        suspended_by: UpdateStatus | None = None
         for st in statuses:
             if (
                 st.source == "odometry_gyro_heading"
@@ -1426,19 +1427,7 @@ def step(
             ):
                 # (Eq. 11 put the jump into its heading)
                 if not gyro_suspended:
-                    open_events, ev = open_events.open(
-                        _GYRO_SUSPENDED,
-                        "gyro",
-                        st.t_ns,
-                        "the gyro is left out of the fusion: Eq. 11's gate rejected the "
-                        f"update (NIS {st.nis:.1f}) as the gyro did what it never did in "
-                        "normal operation (see the gyro_bias_change alarm); its heading "
-                        "follows the wheels' turn until it has agreed with them for "
-                        f"{_GYRO_READMIT_TICKS * dt:.1f} s with its value moving",
-                        "gyro",
-                    )
-                    if ev is not None:
-                        events.append(ev)
+                    suspended_by = st
                 gyro_suspended, gyro_agreeing, gyro_lived = True, 0, 0
             if st.source == "odometry_gyro_heading":
                 learn = (
@@ -1513,6 +1502,20 @@ def step(
                 open_events, rest_alarm, rest_alarm_clear = _rest_gyro_alarm(
                     consts, st, at_rest, rest_alarm, rest_alarm_clear, open_events, events
                 )
+        if suspended_by is not None:
+            # (after the alarm that says what the gyro did: this says what posd did)
+            open_events, ev = open_events.open(
+                _GYRO_SUSPENDED,
+                "gyro",
+                suspended_by.t_ns,
+                "the gyro is left out of the fusion: Eq. 11's gate rejected the update (NIS "
+                f"{suspended_by.nis:.1f}) as the gyro did what it never did in normal "
+                "operation; its heading follows the wheels' turn until it has agreed with "
+                f"them for {_GYRO_READMIT_TICKS * dt:.1f} s with its value moving",
+                "gyro",
+            )
+            if ev is not None:
+                events.append(ev)
         evidence = evidence.next_period()
         if fuse_rest:
             rest = _NO_REST
