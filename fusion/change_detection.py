@@ -43,8 +43,8 @@ innovations:
   against its chi-square at the stated probability.
 - Sustained changes: a two-sided CUSUM on the normalised innovation nu / sqrt(m S),
   clipped at +-3 (a Huber residual: one heavy-tailed update cannot fire it), drift
-  ``k`` = 0.5, and the threshold ``h`` whose two-sided average run length (Siegmund's
-  approximation for unit-variance residuals) is 1 / alpha updates
+  ``k`` = 0.75 (``CUSUM_DRIFT_K``), and the threshold ``h`` whose two-sided average run
+  length (Siegmund's approximation for unit-variance residuals) is 1 / alpha updates
   (:func:`cusum_threshold_for_run_length`). A suboptimal filter's innovations are not
   white (the robot's, ~15x over-modelled, have a lag-1 correlation rho of ~0.5), and a
   CUSUM on correlated residuals drifts: each residual is divided by the square root of
@@ -184,8 +184,19 @@ class OpenEvents:
 
 EXCEEDANCE_PROBABILITY = 0.01
 """the level u of the tail model: the chi-square(1) quantile at 0.99 (times m)"""
-CUSUM_DRIFT_K = 0.5
-"""CUSUM allowance, sigma: half of a one-sigma shift, the classical choice"""
+CUSUM_DRIFT_K = 0.75
+"""CUSUM allowance, sigma: half the shift the test is tuned for (Page: k = delta / 2 is
+optimal for a shift delta), here delta = 1.5 sigma. The sustained changes issue 18 names
+move the whitened residual by about 0.5-2 sigma an update (a 1.23 deg/s bias step: 1.2
+sigma, traced; a 0.4 deg/s step: ~0.5, below what any detector finds in 5 s,
+bench.diagnosis_ceiling). The classical k = 0.5 (delta = 1) spent the budget on shifts
+smaller than those; the threshold h follows k for the same run length (9.14 -> 6.25).
+bench.diagnosis, 40 runs of bias steps, tyres and clean runs at two seeds (0, 100),
+k = 0.5 -> 0.75: bias steps caught 35 -> 35 and 34 -> 33, median latency 1.008 -> 0.883
+and 0.735 -> 0.655 s, named right 29 -> 28 and 24 -> 25; tyres 40 -> 40 both, named
+38 -> 38 and 33 -> 33; clean false alarms 1 -> 0 and 4 -> 2 (over 40 x 35.5 s). Tried
+too: k 0.25, 0.35 (slower, more false alarms), 0.6 (seed 0: latency 0.958 s, named 26),
+1.0 (33 caught, named 26)."""
 CUSUM_CLIP = 3.0
 """each normalised residual is clipped at +-3 sigma before it enters the CUSUM"""
 WARM_UP_TAIL_INDEX = 0.8

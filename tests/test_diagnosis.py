@@ -43,10 +43,11 @@ def test_prior_threshold_is_the_chi_square_quantile_at_the_stated_rate() -> None
     assert alarm_threshold(AlarmStatistics(), alpha) == pytest.approx(17.2, abs=0.05)
 
 
-def test_cusum_threshold_gives_the_stated_run_length() -> None:
-    h = cusum_threshold_for_run_length(30000.0)
-    assert siegmund_run_length(h, 0.5) == pytest.approx(30000.0, rel=1e-6)
-    assert 8.0 < h < 10.0
+@pytest.mark.parametrize(("k", "low", "high"), [(0.5, 8.0, 10.0), (0.75, 5.5, 7.0)])
+def test_cusum_threshold_gives_the_stated_run_length(k: float, low: float, high: float) -> None:
+    h = cusum_threshold_for_run_length(30000.0, k)
+    assert siegmund_run_length(h, k) == pytest.approx(30000.0, rel=1e-6)
+    assert low < h < high
 
 
 @pytest.mark.parametrize("sigma", [1.0, 0.25])
