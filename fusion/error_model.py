@@ -500,6 +500,40 @@ class PeriodAccumulator(NamedTuple):
     gyro_ticks: int = 0
 
 
+class VotePeriod(NamedTuple):
+    """One update period's raw sums over its steady ticks (:func:`_alarm_evidence`) and
+    the calibration in force over them, which :func:`_witness_sums` applies, or another
+    period's."""
+
+    ticks: int = 0
+    yaw_rps: float = 0.0  # sum of the raw gyro rate, rad/s
+    left_mps: float = 0.0  # sums of the raw wheel speeds, m/s
+    right_mps: float = 0.0
+    accel_rps: float = 0.0  # sum of a_y / v, rad/s
+    inv_speed: float = 0.0  # sum of 1 / v, s/m
+    transfer: float = 0.0  # sum of v^2 omega, m^2/s^3
+    gyro_scale: float = 0.0  # the calibration: s_g
+    scale_left: float = 0.0  # eps_l, eps_r
+    scale_right: float = 0.0
+    track_m: float = 1.0  # the compensated track, m
+    accel_bias_y_mps2: float = 0.0  # the accelerometer's learnt lateral bias, m/s^2
+    transfer_gain: float = 0.0  # the load-transfer factor c that Eq. 11's alarm applied
+
+
+def _witness_sums(period: VotePeriod, held: VotePeriod) -> tuple[float, float]:
+    """A period's sums of (gyro - a_y / v) and (wheels - a_y / v), rad/s, compensated with
+    ``held``'s calibration: the gyro through its scale, the wheels through their scales
+    and the track less the load transfer c v^2 omega, a_y less its lateral bias (a bias
+    over v changes with the speed; the level before a change must not)."""
+    unbias = held.accel_bias_y_mps2 * period.inv_speed
+    gyro = period.yaw_rps / (1.0 + held.gyro_scale) - period.accel_rps + unbias
+    turn = (
+        period.right_mps / (1.0 + held.scale_right) - period.left_mps / (1.0 + held.scale_left)
+    ) / held.track_m
+    wheels = turn - period.accel_rps + unbias - held.transfer_gain * period.transfer
+    return gyro, wheels
+
+
 class AlarmEvidence(NamedTuple):
     """What the alarms need beyond Eq. 11's innovation, summed per tick over the update
     period (the three run counters carry over periods), see :func:`_heading_alarm`."""
@@ -522,12 +556,13 @@ class AlarmEvidence(NamedTuple):
     previous_along_m: float = math.nan  # the previous period's along_m, if it had every tick
     previous_along_ticks: int = 0
     recent_innovations: tuple[float, ...] = ()  # Eq. 11's last SHAPE_UPDATES in motion, rad
-    recent_votes: tuple[tuple[int, float, float], ...] = ()  # the same periods' ticks and
-    # compensated vote sums, the accelerometer's learnt lateral bias and the wheels' learnt
-    # load transfer taken out (see _baseline_vote)
+    recent_votes: tuple[VotePeriod, ...] = ()  # the same periods' raw vote sums, each with
+    # the calibration it was compensated with (see _baseline_vote)
     vote_inv_speed: float = 0.0  # sum of 1 / v over the vote's ticks, s/m
-    vote_gyro_cal_rps: float = 0.0  # sum of (gyro / (1 + s_g) - a_y / v), rad/s
-    vote_wheels_cal_rps: float = 0.0  # sum of (compensated wheels' turn rate - a_y / v)
+    vote_yaw_rps: float = 0.0  # sum of the raw gyro rate, rad/s
+    vote_left_mps: float = 0.0  # sums of the raw wheel speeds (increment / dt), m/s
+    vote_right_mps: float = 0.0
+    vote_accel_rps: float = 0.0  # sum of a_y / v (raw a_y), rad/s
     vote_transfer: float = 0.0  # sum of v^2 omega (the load-transfer input), m^2/s^3
     slow_votes: tuple[float, float] = (math.nan, math.nan)  # recent_votes' per-tick means,
     # averaged over plausibility.VOTE_SLOW_TAU_S (see _excursion_vote)
@@ -1360,7 +1395,6 @@ def step(
         v_a_mid,
         watch,
         state.plausibility,
-        cal.gyro_scale,
         speed,
         yaw_rate,
     )
@@ -1449,26 +1483,26 @@ def step(
                 # not), the sensors compensated as the filter compensates them, and the
                 # wheels less the turn's load transfer c v^2 omega, c as Eq. 11's alarm
                 # learnt it (its turn signature's factor): see _baseline_vote
-                unbias = cal.accel_bias_y_mps2 * evidence.vote_inv_speed
-                transfer = applied_offset_gain(heading_alarm, **_heading_alarm_settings(params))
-                votes = (
-                    (
-                        *evidence.recent_votes,
-                        (
-                            evidence.vote_ticks,
-                            evidence.vote_gyro_cal_rps + unbias,
-                            evidence.vote_wheels_cal_rps
-                            + unbias
-                            - transfer * evidence.vote_transfer,
-                        ),
-                    )[-SHAPE_UPDATES:]
-                    if learn
-                    else ()
+                period = VotePeriod(
+                    evidence.vote_ticks,
+                    evidence.vote_yaw_rps,
+                    evidence.vote_left_mps,
+                    evidence.vote_right_mps,
+                    evidence.vote_accel_rps,
+                    evidence.vote_inv_speed,
+                    evidence.vote_transfer,
+                    cal.gyro_scale,
+                    cal.wheel_scale_left,
+                    cal.wheel_scale_right,
+                    track,
+                    cal.accel_bias_y_mps2,
+                    applied_offset_gain(heading_alarm, **_heading_alarm_settings(params)),
                 )
+                votes = (*evidence.recent_votes, period)[-SHAPE_UPDATES:] if learn else ()
                 slow_votes = evidence.slow_votes
-                if learn and evidence.vote_ticks > 0:
-                    ticks, gyro_sum, wheels_sum = votes[-1]
-                    gyro_mean, wheels_mean = gyro_sum / ticks, wheels_sum / ticks
+                if learn and period.ticks > 0:
+                    gyro_sum, wheels_sum = _witness_sums(period, period)
+                    gyro_mean, wheels_mean = gyro_sum / period.ticks, wheels_sum / period.ticks
                     if math.isnan(slow_votes[0]):
                         slow_votes = (gyro_mean, wheels_mean)
                     else:
@@ -1939,7 +1973,6 @@ def _alarm_evidence(
     v_a_mid: float,
     watch: plausibility.PlausibilityState,
     previous: plausibility.PlausibilityState,
-    gyro_scale: float,
     speed: float,
     yaw_rate: float,
 ) -> AlarmEvidence:
@@ -1971,11 +2004,12 @@ def _alarm_evidence(
         if change > step:  # (NaN before the first valid value: never)
             step, step_sign = change, math.copysign(1.0, signed)
     vote_ticks, vote_gyro, vote_wheels = ev.vote_ticks, ev.vote_gyro_rps, ev.vote_wheels_rps
-    vote_inv_speed = ev.vote_inv_speed
-    vote_gyro_cal, vote_wheels_cal, vote_transfer = (
-        ev.vote_gyro_cal_rps,
-        ev.vote_wheels_cal_rps,
-        ev.vote_transfer,
+    vote_inv_speed, vote_transfer = ev.vote_inv_speed, ev.vote_transfer
+    vote_yaw, vote_left, vote_right, vote_accel = (
+        ev.vote_yaw_rps,
+        ev.vote_left_mps,
+        ev.vote_right_mps,
+        ev.vote_accel_rps,
     )
     speed_lp = watch.speed_lp_mps
     if (
@@ -1995,8 +2029,10 @@ def _alarm_evidence(
         vote_gyro += g
         vote_wheels += wh
         vote_inv_speed += 1.0 / speed_lp
-        vote_gyro_cal += frame.yaw_rate_rps / (1.0 + gyro_scale) - accel_rate
-        vote_wheels_cal += (d_right - d_left) / (track * dt) - accel_rate
+        vote_yaw += frame.yaw_rate_rps
+        vote_left += frame.d_left_m / dt
+        vote_right += frame.d_right_m / dt
+        vote_accel += accel_rate
         vote_transfer += speed * speed * yaw_rate
     return AlarmEvidence(
         travel_left,
@@ -2019,8 +2055,10 @@ def _alarm_evidence(
         ev.recent_innovations,
         ev.recent_votes,
         vote_inv_speed,
-        vote_gyro_cal,
-        vote_wheels_cal,
+        vote_yaw,
+        vote_left,
+        vote_right,
+        vote_accel,
         vote_transfer,
     )
 
@@ -2064,12 +2102,13 @@ def _excursion_vote(
     vote too (:func:`_explains`): the bias steps 29, the tyres 38 (a bias draw that the
     monitor had named the gyro with a move of the wrong sign goes to the default)."""
     votes = evidence.recent_votes[-max(1, run_updates) :]
-    n = sum(v[0] for v in votes)
+    n = sum(v.ticks for v in votes)
     slow_gyro, slow_wheels = evidence.slow_votes
     if watch is None or not _vote_ready(watch, n, period_ticks) or math.isnan(slow_gyro):
         return None, 0.0, ""
-    moved_gyro = sum(v[1] for v in votes) / n - slow_gyro
-    moved_wheels = sum(v[2] for v in votes) / n - slow_wheels
+    sums = [_witness_sums(v, v) for v in votes]
+    moved_gyro = sum(g for g, _ in sums) / n - slow_gyro
+    moved_wheels = sum(w for _, w in sums) / n - slow_wheels
     window = f"its last {n} ticks of steady motion (compensated)"
     culprit, moved, words = _moved_alone(moved_gyro, moved_wheels, n, period_ticks, window)
     if not _explains(culprit, moved, nu):
@@ -2161,10 +2200,23 @@ def _baseline_vote(
     and bench.diagnosis' bias steps are named right 29/40 (26/40 raw), the tyres 36/40
     either way. The vote since the change began (:func:`_excursion_vote`) uses them too;
     this period's vote and the monitor's compare raw values against the plausibility
-    monitor's raw 20 s averages."""
-    votes = evidence.recent_votes
+    monitor's raw 20 s averages.
+
+    Both windows are compensated with one calibration, the one in force as the change
+    began (each period keeps its raw sums and its calibration, :class:`VotePeriod`):
+    after the onset the filter takes the change into the calibration (a tyre's drift into
+    the gyro's scale and the track in a turn), and a witness compensated with that
+    calibration moves for a sensor that did not. bench.diagnosis, 40 runs of bias steps
+    and tyres at seeds 0 and 100: the tyres named right 38 -> 38 and 33 -> 35 (two
+    draws the gyro had been blamed for now go to the wheels' vote), the bias steps 28 ->
+    28 and 25 -> 25; 20 runs of every class and both real drives: the same figures."""
+    recent = evidence.recent_votes
     run = max(1, run_updates)
-    after, before = votes[-run:], votes[-run - _BASELINE_VOTE_UPDATES : -run]
+    if len(recent) < run:
+        return None, 0.0, ""
+    held = recent[-run]  # the calibration in force as the change began
+    votes = [(v.ticks, *_witness_sums(v, held)) for v in recent[-run - _BASELINE_VOTE_UPDATES :]]
+    after, before = votes[-run:], votes[:-run]
     n_after = sum(v[0] for v in after)
     periods = [v for v in before if v[0] > 0]
     n_before = sum(v[0] for v in periods)

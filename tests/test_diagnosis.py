@@ -19,7 +19,7 @@ from fusion.change_detection import (
     siegmund_run_length,
     step_or_ramp,
 )
-from fusion.error_model import AlarmEvidence, _gyro_misbehaved
+from fusion.error_model import AlarmEvidence, VotePeriod, _gyro_misbehaved
 
 
 def _alarms(innovations: np.ndarray, alpha: float, arm: int = 100) -> tuple[int, int, int]:
@@ -403,20 +403,33 @@ def test_a_vote_whose_move_contradicts_the_innovation_names_nothing() -> None:
 
 
 def _votes(
-    gyro_rps: float, wheels_rps: float, *, updates: int = 30, run: int = 10, odd: int = 0
+    gyro_rps: float,
+    wheels_rps: float,
+    *,
+    updates: int = 30,
+    run: int = 10,
+    odd: int = 0,
+    turn_rps: float = 0.0,
+    gyro_scale_after: float = 0.0,
 ) -> Any:
     """Evidence whose last ``run`` of ``updates`` periods (10 steady ticks each) moved the
-    gyro's and the wheels' rate against a_y / v by the given amounts, on a noise of
-    0.01 rad/s per tick; ``odd`` periods at the start of the baseline are off by 0.1 rad/s
-    in both (a turn's end that passed as steady)."""
+    gyro's and the wheels' raw rate against a_y / v by the given amounts, on a noise of
+    0.01 rad/s per tick, in a turn at ``turn_rps`` (a_y / v = the turn rate); ``odd``
+    periods at the start of the baseline are off by 0.1 rad/s in both (a turn's end that
+    passed as steady); the filter's gyro scale is 0 until the change and then
+    ``gyro_scale_after``. The calibration is otherwise neutral (unit track, no wheel
+    scale or bias): the wheels' witness is the right wheel's speed less the turn."""
     rng = np.random.default_rng(7)
     votes = []
     for k in range(updates):
         after = k >= updates - run
         off = 0.1 if updates - run - 20 <= k < updates - run - 20 + odd else 0.0
-        g = rng.normal(0.0, 0.01, 10) + (gyro_rps if after else off)
-        w = rng.normal(0.0, 0.01, 10) + (wheels_rps if after else off)
-        votes.append((10, float(g.sum()), float(w.sum())))
+        g = rng.normal(0.0, 0.01, 10) + (gyro_rps if after else off) + turn_rps
+        w = rng.normal(0.0, 0.01, 10) + (wheels_rps if after else off) + turn_rps
+        scale = gyro_scale_after if after else 0.0
+        votes.append(
+            VotePeriod(10, float(g.sum()), 0.0, float(w.sum()), 10 * turn_rps, gyro_scale=scale)
+        )
     return AlarmEvidence(recent_votes=tuple(votes))
 
 
@@ -434,6 +447,19 @@ def test_the_baseline_vote_names_the_sensor_that_moved_alone() -> None:
     assert _baseline_vote(_votes(0.02, 0.0, updates=15), 10, nu=-1e-3) == (None, 0.0, "")
     # two odd periods in the baseline set neither its level nor its spread
     assert _baseline_vote(_votes(0.01, 0.0, odd=2), 10, nu=-1e-3)[0] == "gyro"
+
+
+def test_the_baseline_vote_holds_the_calibration_of_the_changes_onset() -> None:
+    from fusion.error_model import _baseline_vote
+
+    # a wheel's drift in a 0.5 rad/s turn, which the filter began to take into the gyro's
+    # scale (-4 %: the compensated gyro rate rises by 0.02 rad/s, as the wheels' did).
+    # Compensated period by period, both witnesses moved alike and the vote abstained (or
+    # named the gyro); with the onset's calibration for both windows the wheels moved alone
+    evidence = _votes(0.0, 0.02, turn_rps=0.5, gyro_scale_after=-0.04)
+    vote, moved, words = _baseline_vote(evidence, 10, nu=+1e-3)
+    assert vote == "wheels", words
+    assert moved == pytest.approx(0.02, abs=0.005)
 
 
 def test_a_run_of_some_classes_draws_the_events_of_a_run_of_all() -> None:
