@@ -1478,11 +1478,10 @@ def step(
                     if learn
                     else ()
                 )
-                # (gyro - a_y / v) and (wheels - a_y / v) with a_y less its learnt bias
-                # (a bias over v changes with the speed, the level before a change must
-                # not), the sensors compensated as the filter compensates them, and the
-                # wheels less the turn's load transfer c v^2 omega, c as Eq. 11's alarm
-                # learnt it (its turn signature's factor): see _baseline_vote
+                # the period's raw vote sums and the calibration they are compensated
+                # with (_witness_sums: the accelerometer's learnt lateral bias, the
+                # sensors' learnt scales and track, and the turn's load transfer c v^2
+                # omega with c as Eq. 11's alarm learnt it): see _baseline_vote
                 period = VotePeriod(
                     evidence.vote_ticks,
                     evidence.vote_yaw_rps,
@@ -1977,8 +1976,8 @@ def _alarm_evidence(
     yaw_rate: float,
 ) -> AlarmEvidence:
     """One tick's evidence for :func:`_heading_alarm` (raw values where the plausibility
-    monitor's averages are raw, so that they compare; compensated ones, with the load
-    transfer's input, for :func:`_baseline_vote`)."""
+    monitor's averages are raw, so that they compare; for :func:`_baseline_vote` raw
+    sums and the load transfer's input, compensated per period, :class:`VotePeriod`)."""
     dt = frame.dt_s
     resolution = params.wheel_resolution_m
     travel_left, travel_right = ev.travel_left_m, ev.travel_right_m
