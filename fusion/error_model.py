@@ -2164,7 +2164,12 @@ other hypotheses for the vote to name it: "strong" on Kass & Raftery's scale, as
 
 
 def _baseline_vote(
-    evidence: AlarmEvidence, run_updates: int, nu: float
+    evidence: AlarmEvidence,
+    run_updates: int,
+    nu: float,
+    *,
+    accel_bias_rw: float,
+    period_s: float,
 ) -> tuple[str | None, float, str]:
     """Which of the gyro and the wheels moved when a sustained change began, against the
     lateral accelerometer's a_y / v: ("gyro" | "wheels" | None, how far it moved in
@@ -2208,7 +2213,19 @@ def _baseline_vote(
     calibration moves for a sensor that did not. bench.diagnosis, 40 runs of bias steps
     and tyres at seeds 0 and 100: the tyres named right 38 -> 38 and 33 -> 35 (two
     draws the gyro had been blamed for now go to the wheels' vote), the bias steps 28 ->
-    28 and 25 -> 25; 20 runs of every class and both real drives: the same figures."""
+    28 and 25 -> 25; 20 runs of every class and both real drives: the same figures.
+
+    The two moves are not independent: both differences hold -a_y / v, and the
+    accelerometer's bias walks between the windows (``accel_bias_rw``, the filter's own
+    model: 3e-3 m/s^2/sqrt(s), 0.2 deg/s of a_y / v at 1 m/s over 1.5 s) by as much as a
+    small step. That walk is a common term of the moves' covariance, and each
+    hypothesis's -2 ln L is its generalised least-squares fit: m' C^-1 m - (u' C^-1
+    m)^2 / (u' C^-1 u) for its pattern u ((1, 0) the gyro, (0, 1) the wheels, (1, 1) the
+    accelerometer); with no walk these are the z^2 above. Before, a walk of the
+    accelerometer's level by a few tenths of a deg/s during a tyre's slow drift read as
+    "the gyro moved" at z 7. bench.diagnosis, 40 runs at seeds 0 and 100: the tyres
+    named 38 -> 40 and 35 -> 36, the bias steps 28 -> 28 and 25 -> 25 (with twice the
+    walk: bias 26, tyres 40 at seed 0)."""
     recent = evidence.recent_votes
     run = max(1, run_updates)
     if len(recent) < run:
@@ -2235,17 +2252,26 @@ def _baseline_vote(
         moved.append(move)
         se_of.append(se)
         z.append(move / se if se > 0.0 else 0.0)
-    llr = z[0] ** 2 - z[1] ** 2
-    # the third hypothesis: the accelerometer's own level moved, both differences alike
-    # (-2 ln L with their common move fitted, weights 1 / se^2; the two share the
-    # accelerometer's noise, taken as independent: a common-mode wobble then reads as
-    # this hypothesis, which only makes the vote abstain more)
+    # the accelerometer's bias walks between the windows (their centres gap_s apart) and
+    # moves both differences alike: a common term of their covariance
+    window = recent[-run - _BASELINE_VOTE_UPDATES :]
+    inv_speed = sum(v.inv_speed for v in window) / max(1, sum(v.ticks for v in window))
+    gap_s = 0.5 * (len(before) + run) * period_s
+    walk = accel_bias_rw * math.sqrt(gap_s) * inv_speed  # rad/s of a_y / v
     if min(se_of) > 0.0:
-        w_g, w_w = 1.0 / se_of[0] ** 2, 1.0 / se_of[1] ** 2
-        common = (w_g * moved[0] + w_w * moved[1]) / (w_g + w_w)
-        accel_fit = w_g * (moved[0] - common) ** 2 + w_w * (moved[1] - common) ** 2
+        cov = np.diag([se_of[0] ** 2, se_of[1] ** 2]) + walk**2
+        cinv = np.linalg.inv(cov)
+        m = np.array(moved)
+        total = float(m @ cinv @ m)
+
+        def fit(pattern: tuple[float, float]) -> float:
+            u = np.array(pattern)
+            return total - float(u @ cinv @ m) ** 2 / float(u @ cinv @ u)
+
+        l_gyro, l_wheels, accel_fit = fit((1.0, 0.0)), fit((0.0, 1.0)), fit((1.0, 1.0))
     else:
-        accel_fit = 0.0
+        l_gyro, l_wheels, accel_fit = z[1] ** 2, z[0] ** 2, 0.0
+    llr = l_wheels - l_gyro
     words = (
         f"against the lateral accelerometer's a_y/v, from the {len(periods)} updates before "
         f"the change to its {n_after} steady ticks, the gyro moved "
@@ -2253,9 +2279,9 @@ def _baseline_vote(
         f"{math.degrees(moved[1]):+.2f} deg/s (z {z[1]:+.1f}): 2 ln LR gyro:wheels {llr:+.1f}"
     )
     strong = _BASELINE_VOTE_STRONG
-    if llr > strong and accel_fit - z[1] ** 2 > strong and _explains("gyro", moved[0], nu):
+    if llr > strong and accel_fit - l_gyro > strong and _explains("gyro", moved[0], nu):
         return "gyro", moved[0], words
-    if -llr > strong and accel_fit - z[0] ** 2 > strong and _explains("wheels", moved[1], nu):
+    if -llr > strong and accel_fit - l_wheels > strong and _explains("wheels", moved[1], nu):
         return "wheels", moved[1], words
     return None, 0.0, words
 
@@ -2475,7 +2501,13 @@ def _heading_alarm(
     extra_m = abs(nu) * track
     parity: str | None = None  # the baseline vote's verdict (sustained changes only)
     if verdict.sustained:
-        vote, moved, vote_words = _baseline_vote(evidence, verdict.cusum_run, nu)
+        vote, moved, vote_words = _baseline_vote(
+            evidence,
+            verdict.cusum_run,
+            nu,
+            accel_bias_rw=params.accel_bias_rw,
+            period_s=period_s,
+        )
         parity = vote
         if vote is None:
             vote, moved, vote_words = _excursion_vote(

@@ -411,6 +411,7 @@ def _votes(
     odd: int = 0,
     turn_rps: float = 0.0,
     gyro_scale_after: float = 0.0,
+    speed_mps: float = math.inf,
 ) -> Any:
     """Evidence whose last ``run`` of ``updates`` periods (10 steady ticks each) moved the
     gyro's and the wheels' raw rate against a_y / v by the given amounts, on a noise of
@@ -418,7 +419,8 @@ def _votes(
     periods at the start of the baseline are off by 0.1 rad/s in both (a turn's end that
     passed as steady); the filter's gyro scale is 0 until the change and then
     ``gyro_scale_after``. The calibration is otherwise neutral (unit track, no wheel
-    scale or bias): the wheels' witness is the right wheel's speed less the turn."""
+    scale or bias): the wheels' witness is the right wheel's speed less the turn. The
+    speed sets how far the accelerometer's bias walk moves a_y / v (not at all at inf)."""
     rng = np.random.default_rng(7)
     votes = []
     for k in range(updates):
@@ -428,7 +430,15 @@ def _votes(
         w = rng.normal(0.0, 0.01, 10) + (wheels_rps if after else off) + turn_rps
         scale = gyro_scale_after if after else 0.0
         votes.append(
-            VotePeriod(10, float(g.sum()), 0.0, float(w.sum()), 10 * turn_rps, gyro_scale=scale)
+            VotePeriod(
+                10,
+                float(g.sum()),
+                0.0,
+                float(w.sum()),
+                10 * turn_rps,
+                10 / speed_mps,
+                gyro_scale=scale,
+            )
         )
     return AlarmEvidence(recent_votes=tuple(votes))
 
@@ -437,16 +447,48 @@ def test_the_baseline_vote_names_the_sensor_that_moved_alone() -> None:
     from fusion.error_model import _baseline_vote
 
     # nu = theta_e - theta_g: a gyro turning faster lowers it, wheels turning faster raise it
-    assert _baseline_vote(_votes(0.02, 0.0), 10, nu=-1e-3)[0] == "gyro"
-    assert _baseline_vote(_votes(0.0, 0.02), 10, nu=+1e-3)[0] == "wheels"
+    assert (
+        _baseline_vote(_votes(0.02, 0.0), 10, nu=-1e-3, accel_bias_rw=3e-3, period_s=0.1)[0]
+        == "gyro"
+    )
+    assert (
+        _baseline_vote(_votes(0.0, 0.02), 10, nu=+1e-3, accel_bias_rw=3e-3, period_s=0.1)[0]
+        == "wheels"
+    )
     # a move that does not explain the innovation's sign names nothing
-    assert _baseline_vote(_votes(0.02, 0.0), 10, nu=+1e-3)[0] is None
+    assert (
+        _baseline_vote(_votes(0.02, 0.0), 10, nu=+1e-3, accel_bias_rw=3e-3, period_s=0.1)[0] is None
+    )
     # both moved alike: the accelerometer's own level changed (a turn's rounding), no one
-    assert _baseline_vote(_votes(0.02, 0.02), 10, nu=-1e-3)[0] is None
+    assert (
+        _baseline_vote(_votes(0.02, 0.02), 10, nu=-1e-3, accel_bias_rw=3e-3, period_s=0.1)[0]
+        is None
+    )
     # too few periods before the change to take a level from
-    assert _baseline_vote(_votes(0.02, 0.0, updates=15), 10, nu=-1e-3) == (None, 0.0, "")
+    assert _baseline_vote(
+        _votes(0.02, 0.0, updates=15), 10, nu=-1e-3, accel_bias_rw=3e-3, period_s=0.1
+    ) == (None, 0.0, "")
     # two odd periods in the baseline set neither its level nor its spread
-    assert _baseline_vote(_votes(0.01, 0.0, odd=2), 10, nu=-1e-3)[0] == "gyro"
+    assert (
+        _baseline_vote(_votes(0.01, 0.0, odd=2), 10, nu=-1e-3, accel_bias_rw=3e-3, period_s=0.1)[0]
+        == "gyro"
+    )
+
+
+def test_the_baseline_vote_allows_for_the_accelerometers_bias_walk() -> None:
+    from fusion.error_model import _baseline_vote
+
+    def vote(gyro_rps: float, walk: float) -> str | None:
+        evidence = _votes(gyro_rps, 0.0, speed_mps=1.0)
+        return _baseline_vote(evidence, 10, nu=-1e-3, accel_bias_rw=walk, period_s=0.1)[0]
+
+    # gyro - a_y/v moved 0.57 deg/s, the wheels not: at z ~8 on the windows' own spread,
+    # but the accelerometer's bias walks 0.2 deg/s of a_y/v at 1 m/s in the 1.5 s between
+    # the windows (3e-3 m/s^2/sqrt(s), the filter's model), and that moves both alike: no
+    # strong verdict. Three times the move still names the gyro
+    assert vote(0.01, walk=0.0) == "gyro"
+    assert vote(0.01, walk=3e-3) is None
+    assert vote(0.03, walk=3e-3) == "gyro"
 
 
 def test_the_baseline_vote_holds_the_calibration_of_the_changes_onset() -> None:
@@ -457,7 +499,7 @@ def test_the_baseline_vote_holds_the_calibration_of_the_changes_onset() -> None:
     # Compensated period by period, both witnesses moved alike and the vote abstained (or
     # named the gyro); with the onset's calibration for both windows the wheels moved alone
     evidence = _votes(0.0, 0.02, turn_rps=0.5, gyro_scale_after=-0.04)
-    vote, moved, words = _baseline_vote(evidence, 10, nu=+1e-3)
+    vote, moved, words = _baseline_vote(evidence, 10, nu=+1e-3, accel_bias_rw=3e-3, period_s=0.1)
     assert vote == "wheels", words
     assert moved == pytest.approx(0.02, abs=0.005)
 
