@@ -2219,9 +2219,8 @@ def _baseline_vote(
     accelerometer's bias walks between the windows (``accel_bias_rw``, the filter's own
     model: 3e-3 m/s^2/sqrt(s), 0.2 deg/s of a_y / v at 1 m/s over 1.5 s) by as much as a
     small step. That walk is a common term of the moves' covariance, and each
-    hypothesis's -2 ln L is its generalised least-squares fit: m' C^-1 m - (u' C^-1
-    m)^2 / (u' C^-1 u) for its pattern u ((1, 0) the gyro, (0, 1) the wheels, (1, 1) the
-    accelerometer); with no walk these are the z^2 above. Before, a walk of the
+    hypothesis's -2 ln L is its generalised least-squares fit (its one move fitted out;
+    with no walk these are the z^2 above). Before, a walk of the
     accelerometer's level by a few tenths of a deg/s during a tyre's slow drift read as
     "the gyro moved" at z 7. bench.diagnosis, 40 runs at seeds 0 and 100: the tyres
     named 38 -> 40 and 35 -> 36, the bias steps 28 -> 28 and 25 -> 25 (with twice the
@@ -2258,17 +2257,16 @@ def _baseline_vote(
     inv_speed = sum(v.inv_speed for v in window) / max(1, sum(v.ticks for v in window))
     gap_s = 0.5 * (len(before) + run) * period_s
     walk = accel_bias_rw * math.sqrt(gap_s) * inv_speed  # rad/s of a_y / v
-    if min(se_of) > 0.0:
-        cov = np.diag([se_of[0] ** 2, se_of[1] ** 2]) + walk**2
-        cinv = np.linalg.inv(cov)
-        m = np.array(moved)
-        total = float(m @ cinv @ m)
-
-        def fit(pattern: tuple[float, float]) -> float:
-            u = np.array(pattern)
-            return total - float(u @ cinv @ m) ** 2 / float(u @ cinv @ u)
-
-        l_gyro, l_wheels, accel_fit = fit((1.0, 0.0)), fit((0.0, 1.0)), fit((1.0, 1.0))
+    if min(se_of) > 0.0 and math.isfinite(walk):
+        # C = diag(a, b) + c 11'. Each hypothesis's move fitted out leaves one marginal:
+        # the gyro's (its move free) leaves the wheels' difference, m_w^2 / (b + c); the
+        # wheels' leaves m_g^2 / (a + c); a common move leaves m_g - m_w, whose variance
+        # holds no walk, (m_g - m_w)^2 / (a + b). (Closed forms: a walk far above the
+        # windows' spread would cancel an inverted C to nothing.)
+        a, b, c = se_of[0] ** 2, se_of[1] ** 2, walk**2
+        l_gyro = moved[1] ** 2 / (b + c)
+        l_wheels = moved[0] ** 2 / (a + c)
+        accel_fit = (moved[0] - moved[1]) ** 2 / (a + b)
     else:
         l_gyro, l_wheels, accel_fit = z[1] ** 2, z[0] ** 2, 0.0
     llr = l_wheels - l_gyro
