@@ -233,9 +233,12 @@ def clean_residuals(params: Any, scenario: Any, seed: int, learnt: bool = False)
     track = params.geometry.track_true_m
     lever = params.geometry.accel_lever_arm_m
     # frame j is sample j + 1
-    d_left = np.array([f.d_left_m for f in frames]) * truth.wheel_radius_left_m[1:] / r_nom
-    d_right = np.array([f.d_right_m for f in frames]) * truth.wheel_radius_right_m[1:] / r_nom
-    gyro = np.array([f.yaw_rate_rps for f in frames]) - truth.gyro_bias_rps[1:]
+    raw_left = np.array([f.d_left_m for f in frames])  # nominal radii
+    raw_right = np.array([f.d_right_m for f in frames])
+    raw_gyro = np.array([f.yaw_rate_rps for f in frames])
+    d_left = raw_left * truth.wheel_radius_left_m[1:] / r_nom
+    d_right = raw_right * truth.wheel_radius_right_m[1:] / r_nom
+    gyro = raw_gyro - truth.gyro_bias_rps[1:]
     a_y = np.array([f.accel_y_mps2 for f in frames])
     omega = truth.yaw_rate_rps[1:]
     speed = truth.speed_mps[1:]
@@ -266,9 +269,6 @@ def clean_residuals(params: Any, scenario: Any, seed: int, learnt: bool = False)
 
     learnt_wheels = None
     if learnt:
-        raw_left = np.array([f.d_left_m for f in frames])
-        raw_right = np.array([f.d_right_m for f in frames])
-        raw_gyro = np.array([f.yaw_rate_rps for f in frames])
         nominal_track = params.geometry.track_nominal_m
         wheel_speed = 0.5 * (raw_left + raw_right) / dt
         learnt_wheels = LearntWheels(
@@ -546,44 +546,27 @@ def main(argv: Sequence[str] | None = None) -> int:
         "searching": searching,
         "searching_learnt": learning,
     }
-    report["targets"] = [
-        {
-            "name": "oracle recall within the grace window",
-            "measured": recall,
-            "limit": diagnosis.RECALL_TARGET,
-            "status": "held" if recall >= diagnosis.RECALL_TARGET else "missed",
-        },
-        {
-            "name": "oracle median latency s",
-            "measured": latency_median,
-            "limit": diagnosis.LATENCY_TARGET_S["gyro_bias_step"],
-            "status": (
-                "held"
-                if latency_median <= diagnosis.LATENCY_TARGET_S["gyro_bias_step"]
-                else "missed"
-            ),
-        },
+    recall_limit = diagnosis.RECALL_TARGET
+    latency_limit = diagnosis.LATENCY_TARGET_S["gyro_bias_step"]
+    checks: list[tuple[str, float, float, bool]] = [  # (name, measured, limit, at least)
+        ("oracle recall within the grace window", recall, recall_limit, True),
+        ("oracle median latency s", latency_median, latency_limit, False),
     ]
     for name, found in (("searching oracle", searching), ("learning oracle", learning)):
-        for what, value, limit, above in (
-            ("recall within the grace window", found["recall"], diagnosis.RECALL_TARGET, True),
-            ("cause named right", found["cause_right"], diagnosis.RECALL_TARGET, True),
-            (
-                "median latency s",
-                found["latency_median_s"],
-                diagnosis.LATENCY_TARGET_S["gyro_bias_step"],
-                False,
-            ),
-        ):
-            held = value >= limit if above else value <= limit
-            report["targets"].append(
-                {
-                    "name": f"{name} {what}",
-                    "measured": value,
-                    "limit": limit,
-                    "status": "held" if held else "missed",
-                }
-            )
+        checks += [
+            (f"{name} recall within the grace window", found["recall"], recall_limit, True),
+            (f"{name} cause named right", found["cause_right"], recall_limit, True),
+            (f"{name} median latency s", found["latency_median_s"], latency_limit, False),
+        ]
+    report["targets"] = [
+        {
+            "name": name,
+            "measured": value,
+            "limit": limit,
+            "status": "held" if (value >= limit if at_least else value <= limit) else "missed",
+        }
+        for name, value, limit, at_least in checks
+    ]
     report["wall_s"] = time.perf_counter() - started
     print_report(report)
     Path(args.json).write_text(json.dumps(report, indent=1) + "\n")
