@@ -2230,7 +2230,8 @@ def _baseline_vote(
     if len(recent) < run:
         return None, 0.0, ""
     held = recent[-run]  # the calibration in force as the change began
-    votes = [(v.ticks, *_witness_sums(v, held)) for v in recent[-run - _BASELINE_VOTE_UPDATES :]]
+    window = recent[-run - _BASELINE_VOTE_UPDATES :]
+    votes = [(v.ticks, *_witness_sums(v, held)) for v in window]
     after, before = votes[-run:], votes[:-run]
     n_after = sum(v[0] for v in after)
     periods = [v for v in before if v[0] > 0]
@@ -2253,7 +2254,6 @@ def _baseline_vote(
         z.append(move / se if se > 0.0 else 0.0)
     # the accelerometer's bias walks between the windows (their centres gap_s apart) and
     # moves both differences alike: a common term of their covariance
-    window = recent[-run - _BASELINE_VOTE_UPDATES :]
     inv_speed = sum(v.inv_speed for v in window) / max(1, sum(v.ticks for v in window))
     gap_s = 0.5 * (len(before) + run) * period_s
     walk = accel_bias_rw * math.sqrt(gap_s) * inv_speed  # rad/s of a_y / v
